@@ -1,0 +1,170 @@
+"""The procedural phantom: Kitaoka's rules, the ranges the issue sets, its files, and the acceptance
+check that the prepare step recovers its ground-truth centerline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bronchopt.anatomy.io import load_airway, world_to_voxel
+from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, kitaoka_angles, write_phantom
+from bronchopt.anatomy.tree import AirwayTree
+from bronchopt.anatomy.tree_compare import compare_trees
+from bronchopt.case import prepare_case
+from bronchopt.errors import InputError
+
+SEEDS = (0, 1, 2, 3)
+
+
+@pytest.fixture(scope="module")
+def phantoms():
+    return {s: generate_phantom(s) for s in SEEDS}
+
+
+def _chord(b) -> np.ndarray:
+    d = b.points[-1] - b.points[0]
+    return d / np.linalg.norm(d)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+
+
+def test_same_seed_same_phantom_other_seed_other_patient(phantoms):
+    again = generate_phantom(0)
+    assert np.array_equal(again.mask, phantoms[0].mask)
+    np.testing.assert_array_equal(again.affine, phantoms[0].affine)
+    assert phantoms[0].mask.shape != phantoms[1].mask.shape or not np.array_equal(phantoms[0].mask, phantoms[1].mask)
+    lengths = {s: p.tree.by_id()[p.tree.root].length for s, p in phantoms.items()}
+    assert len({round(v, 3) for v in lengths.values()}) == len(SEEDS)
+
+
+def test_trachea_and_depth_in_human_ranges(phantoms):
+    for p in phantoms.values():
+        trachea = p.tree.by_id()[p.tree.root]
+        assert trachea.parent is None and trachea.generation == 0
+        assert 15.0 <= 2 * np.mean(trachea.radius) <= 22.0
+        assert 90.0 <= trachea.length <= 120.0
+        assert max(b.generation for b in p.tree.branches) >= 6
+        np.testing.assert_allclose(np.diag(p.affine)[:3], 0.5)
+
+
+def test_left_right_asymmetry_of_the_main_bronchi(phantoms):
+    for p in phantoms.values():
+        trachea = p.tree.by_id()[p.tree.root]
+        mains = p.tree.children(trachea.id)
+        assert len(mains) == 2
+        right, left = sorted(mains, key=lambda b: -b.points[-1, 0])  # +x is the patient's right
+        axis = _chord(trachea)
+        assert np.mean(right.radius) > np.mean(left.radius)
+        assert right.length < left.length
+        assert _angle(axis, _chord(right)) < _angle(axis, _chord(left))
+
+
+def test_bifurcations_follow_kitaoka(phantoms):
+    n = PhantomConfig().diameter_exponent
+    checked, plane_angles = 0, []
+    for p in phantoms.values():
+        index = p.tree.by_id()
+        for parent in p.tree.branches:
+            kids = p.tree.children(parent.id)
+            if not kids:
+                continue
+            assert len(kids) == 2, "every bifurcation is dichotomous"
+            d0 = 2 * np.mean(parent.radius)
+            d1, d2 = sorted(2 * np.mean(k.radius) for k in kids)
+            # Flow-proportional diameters: d1^n + d2^n = d0^n (radius means carry a few % of wall noise).
+            assert (d1**n + d2**n) / d0**n == pytest.approx(1.0, rel=0.12)
+            for k in kids:
+                np.testing.assert_allclose(k.points[0], parent.points[-1], atol=1e-6)
+                assert k.generation == parent.generation + 1
+            if parent.generation < 2:
+                continue  # the carina and lobar branchings are given, not grown (Kitaoka does the same)
+            minor, major = sorted(kids, key=lambda b: np.mean(b.radius))
+            r = float(np.clip((d1 / d0) ** n, 0.05, 0.5))
+            t1, t2 = kitaoka_angles(r, n)
+            axis = _chord(parent)
+            assert abs(_angle(axis, _chord(minor)) - t1) < np.deg2rad(12)
+            assert abs(_angle(axis, _chord(major)) - t2) < np.deg2rad(12)
+            # Branching plane rotated ~90 deg from the parent's own plane.
+            grand = index.get(parent.parent)
+            if grand is not None and parent.generation >= 3:
+                plane_parent = np.cross(_chord(grand), axis)
+                plane_kids = np.cross(_chord(minor), _chord(major))
+                c = abs(plane_parent @ plane_kids) / np.linalg.norm(plane_parent) / np.linalg.norm(plane_kids)
+                plane_angles.append(np.degrees(np.arccos(min(c, 1.0))))
+            checked += 1
+    assert checked > 50
+    # Successive planes turn ~90 deg; a branch that did not fit was re-oriented about its parent's
+    # axis (rule 7), so a minority departs from it.
+    plane_angles = np.array(plane_angles)
+    assert 75.0 <= np.median(plane_angles) <= 95.0
+    assert np.mean(plane_angles > 60.0) >= 0.7
+
+
+def test_lengths_diameters_and_stopping(phantoms):
+    ratios = []
+    for p in phantoms.values():
+        for b in p.tree.branches:
+            if b.generation >= 3:
+                ratios.append(b.length / (2 * np.mean(b.radius)))
+            # Bifurcation stops near the minimum diameter; nothing is drawn far below it.
+            assert 2 * np.mean(b.radius) > 0.8 * PhantomConfig().min_diameter_mm
+    # Kitaoka: a daughter is about three times as long as wide (shortened where space runs out).
+    assert 2.0 <= np.median(ratios) <= 3.5
+
+
+def test_branches_never_collide(phantoms):
+    cfg = PhantomConfig()
+    for p in phantoms.values():
+        index = p.tree.by_id()
+        for a in p.tree.branches:
+            for b in p.tree.branches:
+                if b.id <= a.id or b.parent == a.id or a.parent == b.id or (a.parent == b.parent):
+                    continue
+                # Only interior points: ends touch their neighbours at bifurcations by construction.
+                pa, pb = a.points[2:-2], b.points[2:-2]
+                if len(pa) == 0 or len(pb) == 0:
+                    continue
+                gap = np.linalg.norm(pa[:, None] - pb[None], axis=-1).min()
+                assert gap > a.radius.max() + b.radius.max() - 0.5 * cfg.clearance_mm, (a.id, b.id)
+        assert len(index) == len(p.tree.branches)
+
+
+def test_mask_holds_the_centerline(phantoms):
+    p = phantoms[0]
+    ijk = np.round(world_to_voxel(p.affine, p.tree.all_points())).astype(int)
+    assert p.mask[tuple(ijk.T)].all()
+    # A point two radii off the trachea's axis, sideways, is tissue.
+    trachea = p.tree.by_id()[p.tree.root]
+    mid = trachea.points[len(trachea.points) // 2]
+    side = mid + np.array([0.0, 2.0 * trachea.radius.max(), 0.0])
+    assert not p.mask[tuple(np.round(world_to_voxel(p.affine, side[None])).astype(int)[0])]
+
+
+def test_write_and_reload(tmp_path, phantoms):
+    p = phantoms[1]
+    nifti, centerline = write_phantom(p, tmp_path / "airway.nii.gz")
+    assert centerline.name == "airway.centerline.json"
+    airway = load_airway(nifti)
+    np.testing.assert_allclose(airway.spacing, 0.5)
+    tree = AirwayTree.load(centerline)
+    assert len(tree.branches) == len(p.tree.branches)
+    np.testing.assert_allclose(tree.all_points(), p.tree.all_points(), atol=1e-4)
+    with pytest.raises(InputError):
+        write_phantom(p, tmp_path / "airway.png")
+    with pytest.raises(InputError):
+        generate_phantom(-1)
+
+
+def test_prepare_recovers_the_ground_truth_centerline(tmp_path, phantoms):
+    """Acceptance: mean distance <= 1 mm, every branch of generation <= 4 found."""
+    p = phantoms[0]
+    nifti, _ = write_phantom(p, tmp_path / "airway.nii.gz")
+    prepare_case(nifti, tmp_path / "case", log=lambda *a, **k: None)
+    extracted = AirwayTree.load(tmp_path / "case" / "centerline.json")
+    result = compare_trees(extracted, p.tree)
+    assert result.mean_distance_mm <= 1.0
+    assert result.missing(max_generation=4) == []
+    found, total = result.found_by_generation[4]
+    assert total == 16 and found == 16
