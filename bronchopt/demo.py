@@ -1,0 +1,113 @@
+"""`make demo`: the main job end to end on the built-in phantom.
+
+Stage 1 (anatomy and rendering): grow a phantom patient, prepare it as a case (mesh, centerline, SDF),
+fly a bronchoscope down the main path and write a contact sheet of what it sees (RGB | depth | normals).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bronchopt.anatomy.phantom import generate_phantom, write_phantom
+from bronchopt.anatomy.tree import AirwayTree, Branch
+from bronchopt.case import load_case, prepare_case
+from bronchopt.dataset.sampling import pose_on_branch
+from bronchopt.fileio import atomic_path
+from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
+from bronchopt.geometry.tum import write_tum
+from bronchopt.render.appearance import AppearanceConfig, shade
+from bronchopt.render.colorize import depth_to_rgb, normals_to_rgb
+from bronchopt.render.raycast import Raycaster
+
+
+def flythrough_poses(tree: AirwayTree, n_views: int = 8, start_mm: float = 15.0,
+                     end_margin_mm: float = 15.0) -> list[tuple[np.ndarray, Branch, float]]:
+    """`n_views` camera poses evenly spaced along the tree's main path (trachea -> widest children).
+
+    Returns (T_world_cam (4, 4), branch, arc length along the whole path mm) per view.
+    """
+    path = tree.main_path()
+    offsets = np.concatenate([[0.0], np.cumsum([b.length for b in path])])
+    stops = np.linspace(start_mm, offsets[-1] - end_margin_mm, n_views)
+    views = []
+    for s in stops:
+        k = int(np.clip(np.searchsorted(offsets, s, side="right") - 1, 0, len(path) - 1))
+        views.append((pose_on_branch(path[k], float(s - offsets[k]), roll=0.0), path[k], float(s)))
+    return views
+
+
+def render_contact_sheet(case_dir: Path, out_png: Path, camera: Camera = DEFAULT_CAMERA,
+                         n_views: int = 8, seed: int = 0) -> list[np.ndarray]:
+    """Render RGB, depth and normals along the main path of a prepared case into one PNG.
+
+    Returns the poses (4, 4) used, in order.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    case = load_case(case_dir)
+    raycaster = Raycaster.from_mesh(case.mesh)
+    views = flythrough_poses(case.tree, n_views)
+    T = torch.as_tensor(np.stack([v[0] for v in views]))
+    hits = raycaster.cast(T, camera)
+    rgb = shade(hits, T, camera, AppearanceConfig(), seed=seed)
+    normals = hits.normals_cam(T)
+    max_depth = float(np.percentile(hits.depth[hits.valid].numpy(), 98))
+
+    fig, axes = plt.subplots(3, n_views, figsize=(1.9 * n_views, 6.3), squeeze=False)
+    for j, (_, branch, s) in enumerate(views):
+        panels = (
+            (rgb[j].permute(1, 2, 0).numpy(), "RGB"),
+            (depth_to_rgb(hits.depth[j], max_depth), "depth"),
+            (normals_to_rgb(normals[j]), "normals"),
+        )
+        for i, (img, label) in enumerate(panels):
+            ax = axes[i, j]
+            ax.imshow(img, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(f"{s:.0f} mm, gen {branch.generation}", fontsize=9)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=10)
+    fig.suptitle(f"{case.name}: fly-through along the main path (depth 0–{max_depth:.0f} mm, "
+                 "near = yellow; normals in the camera frame)", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return [v[0] for v in views]
+
+
+def run_demo(out: Path, seed: int = 0) -> Path:
+    """Phantom -> prepared case -> fly-through contact sheet, under `out`. Returns the sheet's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    print(f"[1/3] growing phantom patient seed {seed} (Kitaoka rules, 6 generations, 0.5 mm voxels)")
+    nifti, truth = write_phantom(generate_phantom(seed), out / "phantom" / "airway.nii.gz")
+
+    case_dir = out / f"phantom{seed}"
+    print(f"[2/3] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
+    info = prepare_case(nifti, case_dir, log=lambda *a, **k: None)
+    counts, checks = info["counts"], info["checks"]
+    print(f"      {counts['branches']} branches, {counts['mesh_faces']} faces, trachea "
+          f"{checks['trachea_width_mm']} mm wide, {sum(info['timings'].values()):.0f} s")
+
+    sheet = out / "flythrough.png"
+    print(f"[3/3] rendering a fly-through of 8 views along the main path")
+    poses = render_contact_sheet(case_dir, sheet, seed=seed)
+    write_tum(out / "flythrough_poses.txt", np.arange(len(poses)), np.stack(poses))
+
+    print(f"\nDone in {time.perf_counter() - t0:.0f} s. The demo grew a synthetic patient's airway tree, "
+          f"turned it into a navigable case and flew a virtual bronchoscope down its main path.")
+    print(f"  contact sheet (RGB | depth | normals per view): {sheet}")
+    print(f"  prepared case: {case_dir}   phantom: {nifti} (ground-truth centerline {truth})")
+    return sheet

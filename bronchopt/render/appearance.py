@@ -1,0 +1,190 @@
+"""Bronchoscope-like RGB from ray-cast geometry (DESIGN §5).
+
+A bronchoscope carries its light next to the lens, so the light is a point at the camera centre and
+the half vector of Blinn-Phong equals the direction back to the camera. Per hit point at distance `r`
+(mm) with unit normal `n` and unit direction `l` towards the camera:
+
+    falloff  = (r_ref^2 + eps^2) / (r^2 + eps^2)                    inverse-square, 1 at r = r_ref
+    radiance = I * falloff * (albedo * max(n.l, 0) + k_s * max(n.l, 0)^shininess)
+    image    = clip(radiance * vignette, 0, 1) ^ (1 / gamma) + N(0, sigma^2), clipped to [0, 1]
+
+with `vignette = 1 - s + s * cos^4(theta)` (theta: angle of the pixel's ray to the optical axis). The
+albedo comes from fractal value noise evaluated at the WORLD hit point, so a surface point keeps its
+colour in every view; its lattice is drawn from `AppearanceConfig.texture_seed` (an anatomy property),
+while `shade(seed=...)` only draws the sensor noise (a per-frame property). Misses are black (before
+noise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+
+from bronchopt.geometry.camera import Camera
+from bronchopt.render.raycast import RayHits
+
+# Lattice period of the value noise in cells; with a 3 mm base cell it repeats every 768 mm, larger
+# than any airway tree.
+_PERIOD = 256
+
+
+@dataclass(frozen=True)
+class AppearanceConfig:
+    """Parameters of the synthetic bronchoscope image.
+
+    Attributes:
+        light_intensity: radiance scale of the point light; a white, head-on (n.l = 1) surface at
+            `reference_distance_mm` reaches `light_intensity` before vignetting and gamma.
+        reference_distance_mm: distance (mm) at which the inverse-square falloff equals 1.
+        falloff_epsilon_mm: softening length (mm) of the falloff, `1 / (r^2 + eps^2)`, so walls that
+            touch the lens saturate instead of diverging.
+        diffuse_strength: weight of the Lambertian term `albedo * max(n.l, 0)`.
+        specular_strength: weight of the white Blinn-Phong lobe (wet mucosa highlights).
+        shininess: Blinn-Phong exponent; larger is a tighter highlight.
+        albedo_rgb: linear RGB base colour of the mucosa (pinkish red).
+        texture_rgb: linear RGB colour the texture blends towards (darker, vascular red).
+        texture_strength: blend weight in [0, 1] from `albedo_rgb` to `texture_rgb` at full noise.
+        texture_contrast: gain of the noise about its mean 0.5 before clipping to [0, 1]; fractal
+            noise has a standard deviation near 0.12, so a gain near 3 uses the full blend range.
+        texture_scale_mm: size (mm) of the coarsest noise cell.
+        texture_octaves: number of fractal octaves (each half the cell size of the previous).
+        texture_persistence: amplitude ratio between successive octaves.
+        texture_seed: seed of the noise lattice; keep it fixed per anatomy so views agree.
+        vignetting_strength: 0 = none, 1 = the full cos^4 law of the lens.
+        noise_sigma: standard deviation of additive gaussian sensor noise, in output [0, 1] units.
+        gamma: display gamma; the output is `linear^(1/gamma)`.
+    """
+
+    light_intensity: float = 1.0
+    reference_distance_mm: float = 12.0
+    falloff_epsilon_mm: float = 2.0
+    diffuse_strength: float = 1.0
+    specular_strength: float = 0.25
+    shininess: float = 24.0
+    albedo_rgb: tuple[float, float, float] = (0.82, 0.32, 0.24)
+    texture_rgb: tuple[float, float, float] = (0.45, 0.09, 0.07)
+    texture_strength: float = 0.6
+    texture_contrast: float = 3.0
+    texture_scale_mm: float = 3.0
+    texture_octaves: int = 4
+    texture_persistence: float = 0.5
+    texture_seed: int = 0
+    vignetting_strength: float = 0.7
+    noise_sigma: float = 0.01
+    gamma: float = 2.2
+
+    def __post_init__(self) -> None:
+        if self.reference_distance_mm <= 0 or self.falloff_epsilon_mm < 0:
+            raise ValueError("reference_distance_mm must be > 0 and falloff_epsilon_mm >= 0")
+        if self.texture_scale_mm <= 0 or self.texture_octaves < 1 or self.texture_contrast < 0:
+            raise ValueError("texture_scale_mm must be > 0, texture_octaves >= 1, texture_contrast >= 0")
+        if not 0.0 <= self.texture_strength <= 1.0 or not 0.0 <= self.vignetting_strength <= 1.0:
+            raise ValueError("texture_strength and vignetting_strength must lie in [0, 1]")
+        if self.gamma <= 0 or self.noise_sigma < 0:
+            raise ValueError("gamma must be > 0 and noise_sigma >= 0")
+
+
+def shade(
+    hits: RayHits,
+    T_world_cam: torch.Tensor,
+    camera: Camera,
+    config: AppearanceConfig = AppearanceConfig(),
+    seed: int = 0,
+) -> torch.Tensor:
+    """Render the RGB bronchoscope image of ray-cast hits.
+
+    Args:
+        hits: from `Raycaster.cast(T_world_cam, camera)`, batch B.
+        T_world_cam: (4, 4) or (B, 4, 4) the poses the hits were cast from.
+        camera: intrinsics of the (H, W) image.
+        config: appearance parameters.
+        seed: seed of the sensor noise (the same seed gives the same image).
+    Returns:
+        (B, 3, H, W) float32 in [0, 1].
+    """
+    valid = hits.valid
+    B, H, W = valid.shape
+    rays = camera.ray_directions(dtype=torch.float32)  # (H, W, 3), z = 1
+    ray_len = torch.linalg.vector_norm(rays, dim=-1)  # = 1 / cos(theta)
+    distance = hits.depth * ray_len  # (B, H, W) mm from the light
+    # n.l with l = -d / |d| towards the camera, computed in the camera frame.
+    cos_incidence = (-(hits.normals_cam(T_world_cam) * rays).sum(-1) / ray_len).clamp_min(0.0)
+
+    eps2 = config.falloff_epsilon_mm**2
+    falloff = (config.reference_distance_mm**2 + eps2) / (distance**2 + eps2)
+    albedo = mucosa_albedo(hits.points_world(T_world_cam, camera), config)  # (B, H, W, 3)
+    diffuse = config.diffuse_strength * albedo * cos_incidence[..., None]
+    specular = config.specular_strength * cos_incidence.pow(config.shininess)[..., None]
+    radiance = config.light_intensity * falloff[..., None] * (diffuse + specular)
+
+    vignette = 1.0 - config.vignetting_strength * (1.0 - ray_len.pow(-4.0))
+    linear = radiance * vignette[None, :, :, None] * valid[..., None]
+    image = linear.clamp(0.0, 1.0).pow(1.0 / config.gamma).permute(0, 3, 1, 2).contiguous()
+    if config.noise_sigma > 0:
+        generator = torch.Generator().manual_seed(int(seed))
+        noise = torch.randn(image.shape, generator=generator, dtype=image.dtype)
+        image = (image + config.noise_sigma * noise).clamp(0.0, 1.0)
+    return image
+
+
+def mucosa_albedo(points_world: torch.Tensor, config: AppearanceConfig = AppearanceConfig()) -> torch.Tensor:
+    """Linear RGB albedo `(..., 3)` in [0, 1] of world points `(..., 3)` mm: a function of the point only.
+
+    `albedo = lerp(albedo_rgb, texture_rgb, texture_strength * clip(0.5 + contrast * (fbm(p) - 0.5)))`.
+    """
+    t = (0.5 + config.texture_contrast * (fractal_noise(points_world, config) - 0.5)).clamp(0.0, 1.0)
+    t = t[..., None]
+    base = torch.tensor(config.albedo_rgb, dtype=points_world.dtype)
+    tint = torch.tensor(config.texture_rgb, dtype=points_world.dtype)
+    return base + (config.texture_strength * t) * (tint - base)
+
+
+def fractal_noise(points_world: torch.Tensor, config: AppearanceConfig = AppearanceConfig()) -> torch.Tensor:
+    """Fractal (fBm) value noise `(...)` in [0, 1] at world points `(..., 3)` mm.
+
+    Octave k samples trilinearly-smoothstepped lattice values at `p * 2^k / texture_scale_mm`, shifted
+    by a per-octave random offset, with amplitude `persistence^k`; the sum is divided by the total
+    amplitude.
+    """
+    perm, values, offsets = _lattice(config.texture_seed, config.texture_octaves)
+    flat = points_world.reshape(-1, 3).to(torch.float32)
+    total = torch.zeros(flat.shape[0], dtype=torch.float32)
+    amplitude, norm = 1.0, 0.0
+    for k in range(config.texture_octaves):
+        q = flat * (2.0**k / config.texture_scale_mm) + offsets[k]
+        total += amplitude * _value_noise(q, perm, values)
+        norm += amplitude
+        amplitude *= config.texture_persistence
+    return (total / norm).reshape(points_world.shape[:-1]).to(points_world.dtype)
+
+
+@lru_cache(maxsize=8)
+def _lattice(seed: int, octaves: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Permutation table (2*P,), lattice values (P,) in [0, 1] and per-octave offsets (octaves, 3)."""
+    generator = torch.Generator().manual_seed(int(seed))
+    perm = torch.randperm(_PERIOD, generator=generator)
+    values = torch.rand(_PERIOD, generator=generator)
+    offsets = torch.rand(octaves, 3, generator=generator) * _PERIOD
+    return torch.cat([perm, perm]), values, offsets
+
+
+def _value_noise(q: torch.Tensor, perm: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Value noise (N,) in [0, 1] at lattice coordinates q (N, 3)."""
+    cell = torch.floor(q)
+    f = q - cell
+    w = f * f * (3.0 - 2.0 * f)  # smoothstep: C1 across cell faces
+    i0 = cell.to(torch.int64) & (_PERIOD - 1)
+    i1 = (i0 + 1) & (_PERIOD - 1)
+    ix = torch.stack([i0[:, 0], i1[:, 0]])  # (2, N)
+    iy = torch.stack([i0[:, 1], i1[:, 1]])
+    iz = torch.stack([i0[:, 2], i1[:, 2]])
+    # Classic hashed lattice: h(x, y, z) = perm[perm[perm[x] + y] + z] (perm is doubled, no masking).
+    hx = perm[ix]  # (2, N)
+    hxy = perm[hx[:, None] + iy[None]]  # (2, 2, N)
+    v = values[perm[hxy[:, :, None] + iz[None, None]]]  # (2, 2, 2, N) indexed [x, y, z]
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+    v = v[0] + wx * (v[1] - v[0])  # (2, 2, N) [y, z]
+    v = v[0] + wy * (v[1] - v[0])  # (2, N) [z]
+    return v[0] + wz * (v[1] - v[0])

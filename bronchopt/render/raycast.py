@@ -1,0 +1,197 @@
+"""Depth, hit triangles and normals by ray casting a triangle mesh with Embree (through `embreex`).
+
+A `Raycaster` is built once per mesh (the BVH build is the expensive part) and then casts one ray per
+pixel for any pose and camera. Rays leave the camera centre along `R @ [x, y, 1]` (camera-frame
+directions with z = 1, see `Camera.ray_directions`), so Embree's ray parameter `t` is the z-depth in mm
+directly (DESIGN §3). Nothing here is differentiable; `render.diff` re-intersects the hit triangles in
+torch for gradients w.r.t. the pose.
+
+We call `EmbreeScene.run(origins, dirs, output=1)` ourselves rather than trimesh's ray wrapper, which
+is about 3x slower for distances (DESIGN §8). `embreex` casts single rays in a loop and holds the GIL,
+so throughput comes from a process pool, one scene per worker (a `Raycaster` pickles by its mesh and
+rebuilds the scene on load).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+import trimesh
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from bronchopt.geometry.camera import Camera
+
+# Embree reports a miss as tfar left at its initial value (1e37) and primID = -1.
+_MISS = -1
+
+
+@dataclass(frozen=True)
+class RayHits:
+    """One ray per pixel, cast from the camera centre.
+
+    Attributes:
+        depth: (B, H, W) float32, z-depth in mm; 0 where the ray hits nothing.
+        tri_id: (B, H, W) int64, index of the hit face in the mesh; -1 where the ray hits nothing.
+        normal_world: (B, H, W, 3) float32, unit normal of the hit face in world coordinates, as the
+            mesh stores it (into the lumen for an airway mesh, i.e. towards the camera); 0 on misses.
+    """
+
+    depth: torch.Tensor
+    tri_id: torch.Tensor
+    normal_world: torch.Tensor
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """(B, H, W) bool, True where the ray hit the mesh."""
+        return self.tri_id >= 0
+
+    def points_cam(self, camera: Camera) -> torch.Tensor:
+        """Hit points in the camera frame, (B, H, W, 3) float32 mm (the origin on misses)."""
+        return self.depth[..., None] * _rays_cam_torch(camera)
+
+    def points_world(self, T_world_cam: torch.Tensor | np.ndarray, camera: Camera) -> torch.Tensor:
+        """Hit points `o + t * d` in world coordinates, (B, H, W, 3) float32 mm.
+
+        `T_world_cam` (4, 4) or (B, 4, 4) is the pose the rays were cast from. Misses give the camera
+        centre (t = 0); mask them with `valid`.
+        """
+        T = _as_batch_torch(T_world_cam, self.depth.shape[0])
+        R, t = T[:, None, :3, :3], T[:, None, None, :3, 3]
+        return self.points_cam(camera) @ R.transpose(-1, -2) + t
+
+    def normals_cam(self, T_world_cam: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Hit-face normals in the camera frame `R^T n`, (B, H, W, 3) float32; 0 on misses."""
+        T = _as_batch_torch(T_world_cam, self.depth.shape[0])
+        return self.normal_world @ T[:, None, :3, :3]
+
+
+class Raycaster:
+    """An Embree scene of one triangle mesh, ready to cast per-pixel rays.
+
+    Args:
+        vertices: (V, 3) world mm.
+        faces: (F, 3) vertex indices; the winding sets the face normals (right-hand rule), which an
+            airway mesh orients into the lumen.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        faces = np.ascontiguousarray(faces, dtype=np.int64)
+        if vertices.ndim != 2 or vertices.shape[1] != 3:
+            raise ValueError(f"vertices must be (V, 3), got {vertices.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+            raise ValueError(f"faces must be (F, 3) with F > 0, got {faces.shape}")
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise ValueError("faces index vertices out of range")
+        self.vertices = vertices
+        self.faces = faces
+        tri = vertices[faces]
+        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        # Degenerate faces keep a zero normal rather than NaN; Embree never reports hits on them.
+        normals = np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+        self.face_normals = normals
+        # A trailing zero row so that indexing with tri_id = -1 (a miss) yields a zero normal.
+        self._normals_pad = np.concatenate([normals, np.zeros((1, 3))]).astype(np.float32)
+        self._build_scene()
+
+    @classmethod
+    def from_mesh(cls, mesh: trimesh.Trimesh) -> "Raycaster":
+        """Build from a trimesh mesh (world mm, normals as wound)."""
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+
+    def _build_scene(self) -> None:
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(
+            scene=self._scene,
+            vertices=self.vertices.astype(np.float32),
+            indices=self.faces.astype(np.int32),
+        )
+        # Embree commits (builds the BVH) on the first query; do it now so timings and errors
+        # belong to construction, not to the first render.
+        probe = np.zeros((1, 3), dtype=np.float32)
+        self._scene.run(probe, probe + np.float32([0.0, 0.0, 1.0]), output=1)
+
+    def __getstate__(self) -> dict:
+        return {"vertices": self.vertices, "faces": self.faces}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["vertices"], state["faces"])
+
+    @property
+    def num_faces(self) -> int:
+        return len(self.faces)
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cast arbitrary rays.
+
+        Args:
+            origins: (N, 3) world mm.
+            directions: (N, 3), not necessarily unit.
+        Returns:
+            t: (N,) float32 ray parameter of the first hit (hit = origin + t * direction), 0 on a miss.
+            tri_id: (N,) int64 hit face index, -1 on a miss.
+        """
+        origins = np.ascontiguousarray(origins, dtype=np.float32)
+        directions = np.ascontiguousarray(directions, dtype=np.float32)
+        out = self._scene.run(origins, directions, output=1)
+        tri_id = out["primID"].astype(np.int64)
+        t = out["tfar"]
+        t[tri_id == _MISS] = 0.0
+        return t, tri_id
+
+    def cast(self, T_world_cam: torch.Tensor | np.ndarray, camera: Camera) -> RayHits:
+        """Cast one ray per pixel from each pose.
+
+        Args:
+            T_world_cam: (4, 4) or (B, 4, 4) camera-to-world pose(s), torch or numpy (mm).
+            camera: intrinsics of the (H, W) image.
+        Returns:
+            `RayHits` with leading batch size B (1 for a single (4, 4) pose).
+        """
+        T = _as_batch_numpy(T_world_cam)
+        B, H, W = T.shape[0], camera.height, camera.width
+        R = T[:, :3, :3].astype(np.float32)
+        centres = T[:, :3, 3].astype(np.float32)
+        rays = _rays_cam_numpy(camera)  # (HW, 3), z = 1
+        dirs = np.matmul(rays[None], R.transpose(0, 2, 1)).reshape(-1, 3)
+        origins = np.repeat(centres, H * W, axis=0)
+        t, tri_id = self.intersect(origins, dirs)
+        tri_id_t = torch.from_numpy(tri_id.reshape(B, H, W))
+        return RayHits(
+            depth=torch.from_numpy(t.reshape(B, H, W)),
+            tri_id=tri_id_t,
+            normal_world=torch.from_numpy(self._normals_pad[tri_id].reshape(B, H, W, 3)),
+        )
+
+
+def _as_batch_numpy(T: torch.Tensor | np.ndarray) -> np.ndarray:
+    T = T.detach().cpu().numpy() if isinstance(T, torch.Tensor) else np.asarray(T)
+    T = T.astype(np.float64, copy=False)
+    if T.shape == (4, 4):
+        T = T[None]
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_world_cam must be (4, 4) or (B, 4, 4), got {T.shape}")
+    return T
+
+
+def _as_batch_torch(T: torch.Tensor | np.ndarray, batch: int) -> torch.Tensor:
+    T = torch.as_tensor(_as_batch_numpy(T), dtype=torch.float32)
+    if T.shape[0] != batch:
+        raise ValueError(f"pose batch {T.shape[0]} does not match the hits' batch {batch}")
+    return T
+
+
+@lru_cache(maxsize=16)
+def _rays_cam_numpy(camera: Camera) -> np.ndarray:
+    rays = camera.ray_directions(dtype=torch.float64).reshape(-1, 3).numpy().astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
+def _rays_cam_torch(camera: Camera) -> torch.Tensor:
+    return camera.ray_directions(dtype=torch.float32)
