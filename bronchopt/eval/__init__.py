@@ -1,0 +1,1 @@
+"""Evaluation: metrics, benchmark tables, reports and figures."""
