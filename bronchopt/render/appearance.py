@@ -23,7 +23,7 @@ from functools import lru_cache
 import torch
 
 from bronchopt.geometry.camera import Camera
-from bronchopt.render.raycast import RayHits
+from bronchopt.render.raycast import Raycaster, RayHits, _as_batch_torch
 
 # Lattice period of the value noise in cells; with a 3 mm base cell it repeats every 768 mm, larger
 # than any airway tree.
@@ -92,6 +92,8 @@ def shade(
     camera: Camera,
     config: AppearanceConfig = AppearanceConfig(),
     seed: int = 0,
+    vertex_albedo: torch.Tensor | None = None,
+    vertex_normals: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Render the RGB bronchoscope image of ray-cast hits.
 
@@ -101,20 +103,35 @@ def shade(
         camera: intrinsics of the (H, W) image.
         config: appearance parameters.
         seed: seed of the sensor noise (the same seed gives the same image).
+        vertex_albedo: (V, 3) per-vertex albedo of the mesh (`mucosa_albedo` at its vertices),
+            interpolated at the hits instead of evaluating the texture per pixel (much faster).
+        vertex_normals: (V, 3) per-vertex normals, interpolated for smooth shading instead of the
+            faceted face normals.
     Returns:
         (B, 3, H, W) float32 in [0, 1].
+
+    `Shader` precomputes both per mesh; this function with neither is the exact per-pixel reference.
     """
     valid = hits.valid
     B, H, W = valid.shape
     rays = camera.ray_directions(dtype=torch.float32)  # (H, W, 3), z = 1
     ray_len = torch.linalg.vector_norm(rays, dim=-1)  # = 1 / cos(theta)
     distance = hits.depth * ray_len  # (B, H, W) mm from the light
+    if vertex_normals is None:
+        normals_cam = hits.normals_cam(T_world_cam)
+    else:
+        R = _as_batch_torch(T_world_cam, B)[:, None, :3, :3]
+        normals_cam = torch.nn.functional.normalize(hits.interpolate(vertex_normals), dim=-1) @ R
     # n.l with l = -d / |d| towards the camera, computed in the camera frame.
-    cos_incidence = (-(hits.normals_cam(T_world_cam) * rays).sum(-1) / ray_len).clamp_min(0.0)
+    n_dot_d = normals_cam[..., 0] * rays[..., 0] + normals_cam[..., 1] * rays[..., 1] + normals_cam[..., 2]
+    cos_incidence = (-n_dot_d / ray_len).clamp_min(0.0)
 
     eps2 = config.falloff_epsilon_mm**2
     falloff = (config.reference_distance_mm**2 + eps2) / (distance**2 + eps2)
-    albedo = mucosa_albedo(hits.points_world(T_world_cam, camera), config)  # (B, H, W, 3)
+    if vertex_albedo is None:
+        albedo = mucosa_albedo(hits.points_world(T_world_cam, camera), config)  # (B, H, W, 3)
+    else:
+        albedo = hits.interpolate(vertex_albedo)
     diffuse = config.diffuse_strength * albedo * cos_incidence[..., None]
     specular = config.specular_strength * cos_incidence.pow(config.shininess)[..., None]
     radiance = config.light_intensity * falloff[..., None] * (diffuse + specular)
@@ -127,6 +144,27 @@ def shade(
         noise = torch.randn(image.shape, generator=generator, dtype=image.dtype)
         image = (image + config.noise_sigma * noise).clamp(0.0, 1.0)
     return image
+
+
+class Shader:
+    """Bronchoscope shading of one mesh with its texture and smooth normals precomputed per vertex.
+
+    The mucosa texture is evaluated once at the mesh's vertices and interpolated at the hits (it stays
+    fixed to the anatomy, and is as detailed as the mesh: about 0.5 mm vertex spacing on a 200k-face
+    airway, against a finest noise cell of `texture_scale_mm / 2^(octaves-1)`); normals are
+    interpolated vertex normals, so marching-cubes facets do not show.
+    """
+
+    def __init__(self, raycaster: Raycaster, config: AppearanceConfig = AppearanceConfig()) -> None:
+        self.config = config
+        vertices = torch.as_tensor(raycaster.vertices, dtype=torch.float32)
+        self.vertex_albedo = mucosa_albedo(vertices, config)
+        self.vertex_normals = torch.as_tensor(raycaster.vertex_normals)
+
+    def __call__(self, hits: RayHits, T_world_cam: torch.Tensor, camera: Camera, seed: int = 0) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1]; see `shade`."""
+        return shade(hits, T_world_cam, camera, self.config, seed=seed,
+                     vertex_albedo=self.vertex_albedo, vertex_normals=self.vertex_normals)
 
 
 def mucosa_albedo(points_world: torch.Tensor, config: AppearanceConfig = AppearanceConfig()) -> torch.Tensor:

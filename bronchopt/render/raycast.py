@@ -38,11 +38,27 @@ class RayHits:
         tri_id: (B, H, W) int64, index of the hit face in the mesh; -1 where the ray hits nothing.
         normal_world: (B, H, W, 3) float32, unit normal of the hit face in world coordinates, as the
             mesh stores it (into the lumen for an airway mesh, i.e. towards the camera); 0 on misses.
+        bary: (B, H, W, 3) float32 barycentric weights of the hit point on its face's three vertices
+            (0 on misses).
+        vertex_ids: (B, H, W, 3) int64 the hit face's vertex indices (0 on misses, where `bary` is 0).
     """
 
     depth: torch.Tensor
     tri_id: torch.Tensor
     normal_world: torch.Tensor
+    bary: torch.Tensor | None = None
+    vertex_ids: torch.Tensor | None = None
+
+    def interpolate(self, vertex_values: torch.Tensor) -> torch.Tensor:
+        """Per-vertex values `(V, C)` interpolated at each hit with its barycentric weights, `(B, H, W, C)`
+        (0 on misses). Smooth shading normals and anatomy-fixed textures come from here."""
+        if self.bary is None or self.vertex_ids is None:
+            raise ValueError("these hits carry no barycentric coordinates")
+        B, H, W = self.depth.shape
+        g = vertex_values[self.vertex_ids.reshape(-1)].reshape(B, H, W, 3, -1)
+        w = self.bary[..., None]
+        # Explicit sum: torch's reduction over a size-3 axis is several times slower on the CPU.
+        return w[..., 0, :] * g[..., 0, :] + w[..., 1, :] * g[..., 1, :] + w[..., 2, :] * g[..., 2, :]
 
     @property
     def valid(self) -> torch.Tensor:
@@ -76,9 +92,13 @@ class Raycaster:
         vertices: (V, 3) world mm.
         faces: (F, 3) vertex indices; the winding sets the face normals (right-hand rule), which an
             airway mesh orients into the lumen.
+        robust: Embree's robust traversal (`RTC_SCENE_FLAG_ROBUST`, embreex's default), which never
+            lets a ray slip through the shared edge of two triangles. Without it the 200k-face ATM'22
+            mesh casts about 25 % faster, and 4 of 18.6 M rays (466 centerline poses at 200x200)
+            leaked through the wall to a miss (`benchmarks/bench_render.py`).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, robust: bool = True) -> None:
         vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         faces = np.ascontiguousarray(faces, dtype=np.int64)
         if vertices.ndim != 2 or vertices.shape[1] != 3:
@@ -89,6 +109,7 @@ class Raycaster:
             raise ValueError("faces index vertices out of range")
         self.vertices = vertices
         self.faces = faces
+        self.robust = bool(robust)
         tri = vertices[faces]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         length = np.linalg.norm(normals, axis=1, keepdims=True)
@@ -97,15 +118,17 @@ class Raycaster:
         self.face_normals = normals
         # A trailing zero row so that indexing with tri_id = -1 (a miss) yields a zero normal.
         self._normals_pad = np.concatenate([normals, np.zeros((1, 3))]).astype(np.float32)
+        self._faces_pad = np.concatenate([self.faces, np.zeros((1, 3), dtype=np.int64)])
+        self._vertex_normals: np.ndarray | None = None
         self._build_scene()
 
     @classmethod
-    def from_mesh(cls, mesh: trimesh.Trimesh) -> "Raycaster":
+    def from_mesh(cls, mesh: trimesh.Trimesh, robust: bool = True) -> "Raycaster":
         """Build from a trimesh mesh (world mm, normals as wound)."""
-        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), robust=robust)
 
     def _build_scene(self) -> None:
-        self._scene = rtcore_scene.EmbreeScene()
+        self._scene = rtcore_scene.EmbreeScene(robust=self.robust)
         TriangleMesh(
             scene=self._scene,
             vertices=self.vertices.astype(np.float32),
@@ -117,10 +140,10 @@ class Raycaster:
         self._scene.run(probe, probe + np.float32([0.0, 0.0, 1.0]), output=1)
 
     def __getstate__(self) -> dict:
-        return {"vertices": self.vertices, "faces": self.faces}
+        return {"vertices": self.vertices, "faces": self.faces, "robust": self.robust}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["vertices"], state["faces"])
+        self.__init__(state["vertices"], state["faces"], robust=state["robust"])
 
     @property
     def num_faces(self) -> int:
@@ -136,13 +159,36 @@ class Raycaster:
             t: (N,) float32 ray parameter of the first hit (hit = origin + t * direction), 0 on a miss.
             tri_id: (N,) int64 hit face index, -1 on a miss.
         """
+        t, tri_id, _ = self._run(origins, directions)
+        return t, tri_id
+
+    def _run(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`intersect` plus the hits' barycentric weights (N, 3) float32 (0 on misses)."""
         origins = np.ascontiguousarray(origins, dtype=np.float32)
         directions = np.ascontiguousarray(directions, dtype=np.float32)
         out = self._scene.run(origins, directions, output=1)
         tri_id = out["primID"].astype(np.int64)
+        miss = tri_id == _MISS
         t = out["tfar"]
-        t[tri_id == _MISS] = 0.0
-        return t, tri_id
+        t[miss] = 0.0
+        u, v = out["u"], out["v"]
+        bary = np.stack([1.0 - u - v, u, v], axis=1)
+        bary[miss] = 0.0
+        return t, tri_id, bary
+
+    @property
+    def vertex_normals(self) -> np.ndarray:
+        """(V, 3) float32 unit vertex normals: the area-weighted mean of the adjacent faces' normals, so
+        they point into the lumen like the faces (computed once)."""
+        if self._vertex_normals is None:
+            tri = self.vertices[self.faces]
+            area_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            acc = np.zeros_like(self.vertices)
+            for k in range(3):
+                np.add.at(acc, self.faces[:, k], area_normals)
+            length = np.linalg.norm(acc, axis=1, keepdims=True)
+            self._vertex_normals = np.divide(acc, length, out=np.zeros_like(acc), where=length > 0).astype(np.float32)
+        return self._vertex_normals
 
     def cast(self, T_world_cam: torch.Tensor | np.ndarray, camera: Camera) -> RayHits:
         """Cast one ray per pixel from each pose.
@@ -160,12 +206,14 @@ class Raycaster:
         rays = _rays_cam_numpy(camera)  # (HW, 3), z = 1
         dirs = np.matmul(rays[None], R.transpose(0, 2, 1)).reshape(-1, 3)
         origins = np.repeat(centres, H * W, axis=0)
-        t, tri_id = self.intersect(origins, dirs)
-        tri_id_t = torch.from_numpy(tri_id.reshape(B, H, W))
+        t, tri_id, bary = self._run(origins, dirs)
         return RayHits(
             depth=torch.from_numpy(t.reshape(B, H, W)),
-            tri_id=tri_id_t,
-            normal_world=torch.from_numpy(self._normals_pad[tri_id].reshape(B, H, W, 3)),
+            tri_id=torch.from_numpy(tri_id.reshape(B, H, W)),
+            # np.take gathers rows ~3x faster than fancy indexing (measured in bench_render.py).
+            normal_world=torch.from_numpy(np.take(self._normals_pad, tri_id, axis=0).reshape(B, H, W, 3)),
+            bary=torch.from_numpy(bary.reshape(B, H, W, 3)),
+            vertex_ids=torch.from_numpy(np.take(self._faces_pad, tri_id, axis=0).reshape(B, H, W, 3)),
         )
 
 
