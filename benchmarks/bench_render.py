@@ -10,7 +10,7 @@
 (b) throughput of a 2-process pool against a 1-process pool (maps/s);
 (c) differentiable depth at 128x128, Embree cast + torch re-intersection + backward of a scalar loss
     (target <= 10 ms), and the re-intersection alone with the triangle ids reused;
-(d) the full RGB shade at 200x200.
+(d) RGB shading at 200x200: the per-vertex `Shader` used everywhere, and the exact per-pixel `shade`.
 
 Poses are spread evenly over the ground-truth poses of the benchmark sampler (every 5 mm along every
 centerline, optical axis distal, camera at least 0.5 mm inside the wall by the SDF). Every figure is
@@ -38,7 +38,7 @@ from bronchopt.case import load_case, prepare_case
 from bronchopt.dataset.sampling import SamplingConfig, centerline_poses, spread_evenly
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.se3 import se3_exp
-from bronchopt.render.appearance import shade
+from bronchopt.render.appearance import Shader, shade
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster, _rays_cam_numpy
 
@@ -285,8 +285,10 @@ def run(case_dir: Path, args) -> tuple[list[tuple[str, float, str, str]], list[s
 
     # (d) RGB.
     hits = [raycaster.cast(T, cam200) for T in poses]
-    table.time("(d) RGB shade 200x200 (from hits)", lambda i: shade(hits[i], poses[i], cam200), n)
-    table.time("    cast + shade 200x200", lambda i: shade(raycaster.cast(poses[i], cam200), poses[i], cam200), n)
+    shader = Shader(raycaster)
+    table.time("(d) RGB Shader 200x200 (per-vertex texture, smooth normals)", lambda i: shader(hits[i], poses[i], cam200), n)
+    table.time("    exact per-pixel shade 200x200 (reference)", lambda i: shade(hits[i], poses[i], cam200), n)
+    table.time("    cast + Shader 200x200", lambda i: shader(raycaster.cast(poses[i], cam200), poses[i], cam200), n)
     return table.rows, notes
 
 

@@ -36,6 +36,36 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     run_demo(Path(args.out), seed=args.seed)
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    from bronchopt.eval.report import comparison_markdown, load_summary, text_table
+
+    if args.compare:
+        if args.dataset is not None or args.method is not None:
+            raise InputError("--compare takes results folders only; leave out DATASET and --method.")
+        summaries = [load_summary(d) for d in args.compare]
+        text = comparison_markdown(summaries)
+        if args.out is not None:
+            from bronchopt.fileio import write_text
+
+            write_text(args.out, text)
+            print(f"comparison table (all pairs and in-lumen pairs): {args.out}")
+        else:
+            print(text)
+            return
+        print(text_table(summaries))
+        return
+    if args.dataset is None or args.method is None or args.out is None:
+        raise InputError("evaluate needs DATASET, --method NAME and --out RESULTS (or --compare RESULTS...).")
+    from bronchopt.eval.harness import evaluate
+
+    summary = evaluate(args.dataset, args.method, args.out, workers=args.workers, max_pairs=args.pairs,
+                       figures=args.figures)
+    from bronchopt.eval.report import text_table
+
+    print(text_table([summary]))
+    print(f"results: {args.out}/summary.md (all pairs and in-lumen pairs), pairs.csv, poses/, figures/")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bronchopt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -55,10 +85,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label", type=int, nargs="+", help="label value(s) that are airway (default: all non-zero)")
     p.set_defaults(func=_cmd_prepare)
 
-    p = sub.add_parser("demo", help="phantom -> case -> rendered fly-through contact sheet")
+    p = sub.add_parser("demo", help="the main job on the built-in phantom: case, fly-through, benchmark, evaluation")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     p.add_argument("--seed", type=int, default=0, help="phantom seed (default 0)")
     p.set_defaults(func=_cmd_demo)
+
+    from bronchopt.dataset.validate import add_validate_dataset_parser
+    from bronchopt.dataset.writer import add_make_dataset_parser
+
+    add_make_dataset_parser(sub)
+    add_validate_dataset_parser(sub)
+
+    p = sub.add_parser("evaluate", help="run a registration method on a dataset and score it (or --compare results)")
+    p.add_argument("dataset", type=Path, nargs="?", help="dataset folder written by make-dataset")
+    p.add_argument("--method", help="method name (e.g. init) or package.module:factory")
+    p.add_argument("--out", type=Path, help="results folder (with --compare: optional markdown file)")
+    p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    p.add_argument("--pairs", type=int, help="evaluate at most N pairs, spread evenly")
+    p.add_argument("--figures", type=int, default=6, help="sample pairs drawn in figures/pairs.png (default 6)")
+    p.add_argument("--compare", type=Path, nargs="+", metavar="RESULTS", help="results folders to put side by side")
+    p.set_defaults(func=_cmd_evaluate)
     return parser
 
 

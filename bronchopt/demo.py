@@ -1,11 +1,14 @@
 """`make demo`: the main job end to end on the built-in phantom.
 
-Stage 1 (anatomy and rendering): grow a phantom patient, prepare it as a case (mesh, centerline, SDF),
-fly a bronchoscope down the main path and write a contact sheet of what it sees (RGB | depth | normals).
+1. Anatomy and rendering: grow a phantom patient, prepare it as a case (mesh, centerline, SDF), fly a
+   bronchoscope down the main path and write a contact sheet of what it sees (RGB | depth | normals).
+2. Benchmark: render a benchmark dataset on the phantom (ground-truth poses every 5 mm on every branch,
+   perturbed initial poses in three levels), evaluate the registration methods on it and print the table.
 """
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
@@ -16,12 +19,19 @@ from bronchopt.anatomy.phantom import generate_phantom, write_phantom
 from bronchopt.anatomy.tree import AirwayTree, Branch
 from bronchopt.case import load_case, prepare_case
 from bronchopt.dataset.sampling import pose_on_branch
-from bronchopt.fileio import atomic_path
+from bronchopt.dataset.writer import make_dataset
+from bronchopt.eval.harness import evaluate
+from bronchopt.eval.report import comparison_markdown, load_summary, text_table
+from bronchopt.fileio import atomic_path, write_text
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.tum import write_tum
-from bronchopt.render.appearance import AppearanceConfig, shade
+from bronchopt.render.appearance import AppearanceConfig, Shader
 from bronchopt.render.colorize import depth_to_rgb, normals_to_rgb
 from bronchopt.render.raycast import Raycaster
+
+
+# Methods the demo evaluates, in table order; later capabilities add theirs.
+DEMO_METHODS = ("init",)
 
 
 def flythrough_poses(tree: AirwayTree, n_views: int = 8, start_mm: float = 15.0,
@@ -56,7 +66,7 @@ def render_contact_sheet(case_dir: Path, out_png: Path, camera: Camera = DEFAULT
     views = flythrough_poses(case.tree, n_views)
     T = torch.as_tensor(np.stack([v[0] for v in views]))
     hits = raycaster.cast(T, camera)
-    rgb = shade(hits, T, camera, AppearanceConfig(), seed=seed)
+    rgb = Shader(raycaster, AppearanceConfig())(hits, T, camera, seed=seed)
     normals = hits.normals_cam(T)
     max_depth = float(np.percentile(hits.depth[hits.valid].numpy(), 98))
 
@@ -91,23 +101,45 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    print(f"[1/3] growing phantom patient seed {seed} (Kitaoka rules, 6 generations, 0.5 mm voxels)")
+    print(f"[1/5] growing phantom patient seed {seed} (Kitaoka rules, 6 generations, 0.5 mm voxels)")
     nifti, truth = write_phantom(generate_phantom(seed), out / "phantom" / "airway.nii.gz")
 
     case_dir = out / f"phantom{seed}"
-    print(f"[2/3] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
+    print(f"[2/5] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
     info = prepare_case(nifti, case_dir, log=lambda *a, **k: None)
     counts, checks = info["counts"], info["checks"]
     print(f"      {counts['branches']} branches, {counts['mesh_faces']} faces, trachea "
           f"{checks['trachea_width_mm']} mm wide, {sum(info['timings'].values()):.0f} s")
 
     sheet = out / "flythrough.png"
-    print(f"[3/3] rendering a fly-through of 8 views along the main path")
+    print(f"[3/5] rendering a fly-through of 8 views along the main path")
     poses = render_contact_sheet(case_dir, sheet, seed=seed)
     write_tum(out / "flythrough_poses.txt", np.arange(len(poses)), np.stack(poses))
 
-    print(f"\nDone in {time.perf_counter() - t0:.0f} s. The demo grew a synthetic patient's airway tree, "
-          f"turned it into a navigable case and flew a virtual bronchoscope down its main path.")
+    bench = out / "benchmark"
+    print(f"[4/5] rendering a benchmark on the phantom -> {bench}")
+    if bench.exists():
+        shutil.rmtree(bench)
+    meta = make_dataset([case_dir], bench, mode="benchmark", seed=seed, workers=2)
+    counts = meta["counts"]
+    print("      " + ", ".join(f"{counts.get(k, 0)} {k}" for k in ("easy", "medium", "hard")) + " pairs")
+
+    results = {}
+    for k, method in enumerate(DEMO_METHODS):
+        results[method] = out / "results" / method
+        print(f"[5/5] evaluating `{method}` ({k + 1}/{len(DEMO_METHODS)}) -> {results[method]}")
+        evaluate(bench, method, results[method], workers=2)
+    summaries = [load_summary(r) for r in results.values()]
+    write_text(out / "comparison.md", comparison_markdown(summaries, title="Demo: phantom benchmark"))
+    print("\nAll pairs (means; the pose errors ± std; rates in %):\n" + text_table(summaries) + "\n")
+
+    print(f"Done in {time.perf_counter() - t0:.0f} s. The demo grew a synthetic patient's airway tree, "
+          f"turned it into a navigable case, flew a virtual bronchoscope down its main path, rendered a "
+          f"benchmark of {sum(counts.get(k, 0) for k in ('easy', 'medium', 'hard'))} perturbed poses on it "
+          f"and scored {', '.join(DEMO_METHODS)} (`init` = no correction: the error to beat).")
     print(f"  contact sheet (RGB | depth | normals per view): {sheet}")
-    print(f"  prepared case: {case_dir}   phantom: {nifti} (ground-truth centerline {truth})")
+    print(f"  benchmark dataset: {bench}   prepared case: {case_dir}   phantom: {nifti}")
+    for method, r in results.items():
+        print(f"  {method}: {r}/summary.md, figures in {r}/figures/ (pairs.png, errors.png)")
+    print(f"  side-by-side table: {out / 'comparison.md'}")
     return sheet

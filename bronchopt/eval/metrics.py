@@ -39,7 +39,7 @@ def _as_float64(x: Any) -> np.ndarray:
 
 
 def _as_pose_tensor(T: Any, name: str, rotation_ok: bool = False) -> torch.Tensor:
-    T = torch.from_numpy(_as_float64(T))
+    T = torch.tensor(_as_float64(T))  # a copy: inputs may be read-only views
     square = (3, 4) if rotation_ok else (4,)
     if T.ndim not in (2, 3) or T.shape[-1] != T.shape[-2] or T.shape[-1] not in square:
         want = "(4, 4) or (N, 4, 4)" + (" (or 3x3 rotations)" if rotation_ok else "")

@@ -55,6 +55,12 @@ class AppearanceConfig:
         vignetting_strength: 0 = none, 1 = the full cos^4 law of the lens.
         noise_sigma: standard deviation of additive gaussian sensor noise, in output [0, 1] units.
         gamma: display gamma; the output is `linear^(1/gamma)`.
+        auto_exposure: scale each image's linear radiance like a bronchoscope's automatic gain, so
+            that its `exposure_percentile` brightest pixel (max over RGB, valid pixels) reaches
+            `exposure_target`; without it a wall a millimetre from the lens saturates to white.
+        exposure_percentile: which pixel (as a fraction of the valid ones, by brightness) is metered.
+        exposure_target: linear value the metered pixel is brought to.
+        exposure_gain_range: (lowest, highest) gain the automatic exposure may apply.
     """
 
     light_intensity: float = 1.0
@@ -74,6 +80,10 @@ class AppearanceConfig:
     vignetting_strength: float = 0.7
     noise_sigma: float = 0.01
     gamma: float = 2.2
+    auto_exposure: bool = True
+    exposure_percentile: float = 0.95
+    exposure_target: float = 0.85
+    exposure_gain_range: tuple[float, float] = (0.01, 4.0)
 
     def __post_init__(self) -> None:
         if self.reference_distance_mm <= 0 or self.falloff_epsilon_mm < 0:
@@ -84,6 +94,9 @@ class AppearanceConfig:
             raise ValueError("texture_strength and vignetting_strength must lie in [0, 1]")
         if self.gamma <= 0 or self.noise_sigma < 0:
             raise ValueError("gamma must be > 0 and noise_sigma >= 0")
+        low, high = self.exposure_gain_range
+        if not (0.0 < self.exposure_percentile <= 1.0 and 0.0 < self.exposure_target and 0.0 < low <= high):
+            raise ValueError("exposure_percentile must lie in (0, 1], exposure_target > 0, 0 < gain low <= high")
 
 
 def shade(
@@ -138,12 +151,35 @@ def shade(
 
     vignette = 1.0 - config.vignetting_strength * (1.0 - ray_len.pow(-4.0))
     linear = radiance * vignette[None, :, :, None] * valid[..., None]
+    if config.auto_exposure:
+        linear = linear * exposure_gain(linear, valid, config)[:, None, None, None]
     image = linear.clamp(0.0, 1.0).pow(1.0 / config.gamma).permute(0, 3, 1, 2).contiguous()
     if config.noise_sigma > 0:
         generator = torch.Generator().manual_seed(int(seed))
         noise = torch.randn(image.shape, generator=generator, dtype=image.dtype)
         image = (image + config.noise_sigma * noise).clamp(0.0, 1.0)
     return image
+
+
+def exposure_gain(linear: torch.Tensor, valid: torch.Tensor, config: AppearanceConfig) -> torch.Tensor:
+    """Per-image automatic gain (B,) that brings the metered pixel of `linear (B, H, W, 3)` to the target.
+
+    Metering uses the brightest channel of every other pixel in each direction (a quarter of the
+    image, enough for a percentile); images with no valid pixel get gain 1.
+    """
+    low, high = config.exposure_gain_range
+    bright = linear[:, ::2, ::2].amax(-1)
+    mask = valid[:, ::2, ::2]
+    gains = torch.ones(linear.shape[0], dtype=linear.dtype)
+    for b in range(linear.shape[0]):
+        values = bright[b][mask[b]]
+        if values.numel() == 0:
+            continue
+        k = max(1, min(values.numel(), int(round(config.exposure_percentile * values.numel()))))
+        metered = values.kthvalue(k).values
+        if metered > 0:
+            gains[b] = (config.exposure_target / metered).clamp(low, high)
+    return gains
 
 
 class Shader:

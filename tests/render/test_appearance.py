@@ -18,7 +18,8 @@ CAMERA = DEFAULT_CAMERA.resized(64, 64)
 Z_AXIS = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
 # Only the diffuse term, linear output, no noise: pixel values are I * falloff * albedo * cos(incidence).
 LINEAR = AppearanceConfig(
-    light_intensity=0.4, specular_strength=0.0, vignetting_strength=0.0, noise_sigma=0.0, gamma=1.0
+    light_intensity=0.4, specular_strength=0.0, vignetting_strength=0.0, noise_sigma=0.0, gamma=1.0,
+    auto_exposure=False,
 )
 
 
@@ -141,8 +142,8 @@ def test_closer_walls_are_brighter_by_the_inverse_square(wall):
     assert near.max() < 1.0
     # Same pixel, same ray direction and incidence: only the distance changes, by a factor 2.
     torch.testing.assert_close(near / far, torch.full((3,), 4.0), rtol=1e-4, atol=0)
-    # With the default display settings brightness still falls monotonically with distance.
-    default = replace(AppearanceConfig(), noise_sigma=0.0)
+    # With the default display settings (fixed exposure) brightness still falls monotonically with distance.
+    default = replace(AppearanceConfig(), noise_sigma=0.0, auto_exposure=False)
     values = [render(wall, head_on(d), default)[0, :, v, u].mean().item() for d in (8.0, 12.0, 16.0, 24.0, 40.0)]
     assert all(a > b for a, b in zip(values, values[1:]))
 
@@ -161,3 +162,17 @@ def test_vignetting_darkens_the_corners_of_a_flat_wall(wall):
     # The darkening is the lens's, on top of the falloff: the corner-to-centre ratio drops with it.
     plain_centre = plain[0, :, round(CAMERA.cy), round(CAMERA.cx)].mean()
     assert corners[0] / centre < plain[0, :, 0, 0].mean() / plain_centre
+
+
+def test_auto_exposure_keeps_a_near_wall_from_saturating(wall):
+    config = replace(AppearanceConfig(), noise_sigma=0.0, vignetting_strength=0.0, specular_strength=0.0)
+    fixed = replace(config, auto_exposure=False)
+    near_fixed = render(wall, head_on(1.0), fixed)
+    assert (near_fixed > 0.99).float().mean() > 0.5  # without it the wall is blown out
+    for distance in (1.0, 12.0, 40.0):
+        image = render(wall, head_on(distance), config)
+        linear = image.pow(config.gamma).amax(1).flatten()
+        metered = linear.kthvalue(round(0.95 * linear.numel())).values
+        if distance < 30:  # far walls are too dark for the highest gain; they are only kept unsaturated
+            assert abs(metered.item() - config.exposure_target) < 0.05
+        assert (image < 0.999).float().mean() > 0.9

@@ -1,0 +1,112 @@
+"""What a registration method is, and the registry `bronchopt evaluate --method NAME` looks names up in.
+
+A method is any object with
+
+    register(frame: Frame, case: Case, T_init: np.ndarray (4, 4), camera: Camera) -> RegistrationResult
+
+It sees the frame's RGB image, the case's anatomy (mesh, centerline, SDF from the CT) and the initial
+pose; it never sees the ground truth. Methods are registered by name with `register_method`; the
+built-in ones are imported lazily, so listing them is cheap. A user's own method can also be named as
+`package.module:factory` without registering it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from bronchopt.case import Case
+from bronchopt.errors import InputError
+from bronchopt.geometry.camera import Camera
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One bronchoscope frame given to a method.
+
+    Attributes:
+        case: name of the case (patient) it belongs to.
+        frame_id: its id in the case.
+        rgb: (H, W, 3) uint8 image.
+    """
+
+    case: str
+    frame_id: int
+    rgb: np.ndarray
+
+
+@dataclass
+class RegistrationResult:
+    """A method's answer.
+
+    Attributes:
+        pose: (4, 4) float64 estimated T_world_cam (mm).
+        trajectory: (N, 4, 4) float64 every pose the method visited, initial first, `pose` last.
+        timings: stage name -> seconds spent, for latency reports.
+    """
+
+    pose: np.ndarray
+    trajectory: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Method(Protocol):
+    def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult: ...
+
+
+MethodFactory = Callable[[], Method]
+
+# Built-in methods: name -> "module:factory", imported on first use.
+_BUILTIN: dict[str, str] = {
+    "init": "bronchopt.register.init:InitMethod",
+}
+_REGISTERED: dict[str, MethodFactory] = {}
+
+
+def register_method(name: str, factory: MethodFactory) -> None:
+    """Make `factory()` available as `--method name`."""
+    if not name or any(c.isspace() for c in name):
+        raise ValueError(f"a method name must be a non-empty word, got {name!r}")
+    _REGISTERED[name] = factory
+
+
+def available_methods() -> list[str]:
+    return sorted(set(_BUILTIN) | set(_REGISTERED))
+
+
+def _import(spec: str) -> MethodFactory:
+    module, _, attr = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise InputError(f"Cannot load the method {spec!r} ({e}).") from None
+
+
+def make_method(name: str) -> Method:
+    """An instance of the method called `name` (a registered name or `module:factory`)."""
+    if name in _REGISTERED:
+        return _REGISTERED[name]()
+    if name in _BUILTIN:
+        return _import(_BUILTIN[name])()
+    if ":" in name:
+        return _import(name)()
+    raise InputError(f"Unknown method {name!r}; available: {', '.join(available_methods())} "
+                     "(or give your own as package.module:factory).")
+
+
+def check_result(result: RegistrationResult, name: str) -> RegistrationResult:
+    """Validate what a method returned: a finite proper rigid pose, a trajectory ending at it."""
+    pose = np.asarray(result.pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise ValueError(f"method {name!r} returned a pose that is not a finite 4x4 matrix")
+    R = pose[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(R) - 1.0) > 1e-4 \
+            or np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise ValueError(f"method {name!r} returned a pose whose rotation is not proper")
+    traj = np.asarray(result.trajectory, dtype=np.float64).reshape(-1, 4, 4)
+    if len(traj) == 0 or not np.isfinite(traj).all():
+        raise ValueError(f"method {name!r} returned an empty or non-finite trajectory")
+    return RegistrationResult(pose=pose, trajectory=traj, timings=dict(result.timings))

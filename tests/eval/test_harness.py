@@ -1,0 +1,142 @@
+"""`bronchopt evaluate` end to end on a small phantom benchmark."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
+from bronchopt.case import prepare_case
+from bronchopt.cli import main
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.dataset.writer import make_dataset
+from bronchopt.eval.harness import CSV_COLUMNS, evaluate
+from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.geometry.tum import read_tum
+from bronchopt.register.base import RegistrationResult, register_method
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("harness")
+    phantom = generate_phantom(5, PhantomConfig(generations=3, voxel_size_mm=0.8))
+    nifti, _ = write_phantom(phantom, root / "airway.nii.gz")
+    prepare_case(nifti, root / "phantom5", log=lambda *a, **k: None)
+    make_dataset([root / "phantom5"], root / "bench", mode="benchmark", seed=1, workers=1, progress=False,
+                 pairs_per_case=30)
+    return root / "bench"
+
+
+@pytest.fixture(scope="module")
+def init_results(bench, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results") / "init"
+    summary = evaluate(bench, "init", out, workers=1, figures=3, progress=False)
+    return out, summary
+
+
+def _read_pairs(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_init_errors_equal_those_from_the_dataset_files(bench, init_results):
+    out, _ = init_results
+    rows = _read_pairs(out / "pairs.csv")
+    assert tuple(rows[0].keys()) == CSV_COLUMNS
+    ds = load_dataset(bench)
+    pairs = {(p.case, p.pair_id): p for p in ds.pairs()}
+    assert len(rows) == len(pairs) == 30
+    # Straight from poses.txt and pairs.csv, without the reader.
+    case_dir = bench / rows[0]["case"]
+    ids, T_gt = read_tum(case_dir / "poses.txt")
+    gt = dict(zip((int(i) for i in ids), T_gt))
+    for raw, row in zip(_read_pairs(case_dir / "pairs.csv"), sorted(rows, key=lambda r: int(r["pair_id"]))):
+        assert int(raw["pair_id"]) == int(row["pair_id"])
+        q = np.array([float(raw[k]) for k in ("qx", "qy", "qz", "qw")])
+        T_init = pairs[(row["case"], int(row["pair_id"]))].T_init
+        np.testing.assert_allclose(T_init[:3, 3], [float(raw[k]) for k in ("tx", "ty", "tz")], atol=1e-6)
+        T = gt[int(raw["frame_id"])]
+        assert float(row["trans_err_mm"]) == pytest.approx(translation_error_mm(T_init, T), rel=1e-5, abs=1e-6)
+        assert float(row["rot_err_rad"]) == pytest.approx(rotation_error_rad(T_init, T), rel=1e-5, abs=1e-6)
+        assert float(row["trans_err_mm"]) == pytest.approx(float(row["init_trans_err_mm"]), rel=1e-5)
+        assert row["level"] == raw["level"]
+        assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-6)
+    # The estimated poses file holds the initial poses.
+    ids, T_est = read_tum(out / "poses" / f"{rows[0]['case']}.txt")
+    for i, T in zip(ids, T_est):
+        np.testing.assert_allclose(T, pairs[(rows[0]["case"], int(i))].T_init, atol=1e-5)
+
+
+def test_summary_has_every_level_and_metric(init_results):
+    out, summary = init_results
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["method"] == "init" and set(on_disk["levels"]) == {"easy", "medium", "hard", "all"}
+    block = on_disk["levels"]["all"]
+    assert block["n"] == 30
+    for subset in ("all_pairs", "in_lumen_pairs"):
+        assert set(block[subset]) == {"trans_err_mm", "rot_err_rad", "ds", "nc", "si", "ms"}
+        for stats in block[subset].values():
+            assert {"mean", "std", "median"} <= set(stats)
+    # init returns the initial pose, which the generator keeps inside the lumen.
+    assert block["in_lumen_rate"] == 1.0
+    assert block["all_pairs"]["trans_err_mm"]["mean"] == pytest.approx(block["initial"]["trans_err_mm"]["mean"])
+    assert sum(on_disk["levels"][k]["n"] for k in ("easy", "medium", "hard")) == 30
+    md = (out / "summary.md").read_text()
+    assert "Over in-lumen pairs" in md and "| init | Average |" in md
+    for name in ("pairs.png", "errors.png"):
+        assert (out / "figures" / name).stat().st_size > 10_000
+
+
+class _Truth:
+    """A cheating method (it reads the ground truth) to check the metrics' perfect end."""
+
+    def __init__(self, bench):
+        self.ds = load_dataset(bench)
+
+    def register(self, frame, case, T_init, camera):
+        T = self.ds.cases[frame.case].poses[frame.frame_id]
+        return RegistrationResult(pose=T, trajectory=np.stack([T_init, T]))
+
+
+def test_a_perfect_method_scores_perfectly(bench, tmp_path):
+    register_method("truth-for-test", lambda: _Truth(bench))
+    summary = evaluate(bench, "truth-for-test", tmp_path / "truth", workers=1, figures=0, progress=False)
+    s = summary["levels"]["all"]
+    assert s["all_pairs"]["trans_err_mm"]["mean"] < 1e-4
+    assert s["all_pairs"]["ds"]["mean"] > 0.999 and s["all_pairs"]["nc"]["mean"] > 0.99
+    assert s["all_pairs"]["si"]["mean"] < 1e-5
+    assert s["acc_2mm_0.1rad"] == 1.0
+
+
+def test_workers_give_the_same_metrics(bench, init_results, tmp_path):
+    out, _ = init_results
+    evaluate(bench, "init", tmp_path / "par", workers=2, figures=0, progress=False)
+    a, b = _read_pairs(out / "pairs.csv"), _read_pairs(tmp_path / "par" / "pairs.csv")
+    assert [{k: v for k, v in r.items() if k != "ms"} for r in a] == \
+           [{k: v for k, v in r.items() if k != "ms"} for r in b]
+
+
+def test_cli_compare_and_errors(bench, init_results, tmp_path, capsys):
+    out, _ = init_results
+    assert main(["evaluate", "--compare", str(out), str(out), "--out", str(tmp_path / "cmp.md")]) == 0
+    assert (tmp_path / "cmp.md").read_text().count("| init | Hard |") == 4  # 2 methods x 2 subsets
+    capsys.readouterr()
+    assert main(["evaluate", str(bench), "--method", "no-such-method", "--out", str(tmp_path / "x")]) == 2
+    assert "Unknown method" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    assert main(["evaluate", str(tmp_path / "missing"), "--method", "init", "--out", str(tmp_path / "y")]) == 2
+    assert main(["evaluate", "--compare", str(tmp_path)]) == 2
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert main(["evaluate", str(bench), "--method", "init", "--out", str(locked / "r")]) == 2
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["evaluate", str(bench), "--method", "init", "--out", str(blocker)]) == 2
+    assert main(["evaluate", str(bench), "--method", "init", "--out", str(blocker / "r")]) == 2  # unwritable
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
