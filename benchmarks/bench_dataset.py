@@ -23,13 +23,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shlex
 import shutil
 import sys
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -44,35 +41,16 @@ from bronchopt.images import depth_to_uint16, encode_png, rgb_to_uint8
 from bronchopt.render.appearance import Shader
 from bronchopt.render.raycast import Raycaster
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines, median_ms  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 TARGET_PAIRS_PER_S = 10_000 / 60.0
 PAPER = {"easy": (1.94, 0.14), "medium": (4.29, 0.34), "hard": (6.96, 0.49)}
 
 
-def machine_lines() -> list[str]:
-    cpu = "unknown"
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    return [
-        f"date:     {datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"machine:  {platform.platform()}; CPU {cpu}; nproc {os.cpu_count()}; load average {load}",
-        f"python:   {sys.version.split()[0]}, torch {torch.__version__}",
-        f"command:  {shlex.join([Path(sys.executable).name] + sys.argv)}",
-    ]
 
 
-def median_ms(fn, items) -> float:
-    fn(items[0])
-    times = []
-    for item in items:
-        t0 = time.perf_counter()
-        fn(item)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def stage_times(case_dir: Path, n: int) -> tuple[list[tuple[str, float]], float]:

@@ -15,18 +15,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
 from bronchopt.anatomy.phantom import generate_phantom, write_phantom
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines, write_results  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ATM = REPO.parent / "shared" / "data" / "airways" / "ATM_001_0000.nii.gz"
@@ -34,22 +34,6 @@ ATM_SPACING = ("0.5", "0.8203125", "0.8203125")
 TARGET_S = 60.0
 
 
-def machine_lines() -> list[str]:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    return [
-        f"date:     {datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"machine:  {platform.platform()}; CPU {cpu}; nproc {os.cpu_count()}; load average {load}",
-        f"python:   {sys.version.split()[0]}",
-        f"command:  {shlex.join([Path(sys.executable).name] + sys.argv)}",
-    ]
 
 
 def bronchopt_command() -> list[str]:
@@ -129,10 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     lines.append("The wall times include starting the interpreter and importing bronchopt (~1-2 s); the machine "
                  "is shared, so repeat runs vary.")
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    print(f"written to {args.out}")
+    write_results(text, args.out)
     return 0
 
 

@@ -23,12 +23,9 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import platform
-import shlex
 import sys
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +39,9 @@ from bronchopt.render.appearance import Shader, shade
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster, _rays_cam_numpy
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines, median_ms, write_results  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 ATM = REPO.parent / "shared" / "data" / "airways" / "ATM_001_0000.nii.gz"
 ATM_SPACING = (0.5, 0.8203125, 0.8203125)
@@ -49,34 +49,8 @@ TARGET_DEPTH_MS = 6.0
 TARGET_DIFF_MS = 10.0
 
 
-def machine_lines() -> list[str]:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    return [
-        f"date:     {datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"machine:  {platform.platform()}; CPU {cpu}; nproc {os.cpu_count()}; load average {load}",
-        f"python:   {sys.version.split()[0]}, torch {torch.__version__} ({torch.get_num_threads()} thread(s))",
-        f"command:  {shlex.join([Path(sys.executable).name] + sys.argv)}",
-    ]
 
 
-def median_ms(fn, items, repeat: int = 1) -> float:
-    """Median wall time (ms) of `fn(item)` over the items (each run `repeat` times); one warm-up call."""
-    fn(items[0])
-    times = []
-    for item in items:
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            fn(item)
-            times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def tile_order(camera: Camera, tile: int) -> np.ndarray:
@@ -147,10 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, value, unit, target in rows:
         lines.append(f"{name:<{width}}  {value:>10.2f}  {unit:<7}  {target}")
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    print(f"written to {args.out}")
+    write_results(text, args.out)
     return 0
 
 

@@ -81,15 +81,6 @@ def trachea_aspect(airway: AirwayMask, tree: AirwayTree) -> float:
     return float(np.nanmedian(ratios))
 
 
-def _check_writable(out_dir: Path) -> None:
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"{out_dir}: cannot write the output folder ({e.strerror}).") from None
-
 
 def prepare_case(
     seg_path: str | Path,
@@ -120,7 +111,7 @@ def prepare_case(
         d = airway.report["dropped_component_sizes"]
         log(f"kept the largest component ({airway.report['voxels_kept']} voxels); dropped {len(d)} smaller "
             f"one(s) of {', '.join(map(str, d[:8]))}{' ...' if len(d) > 8 else ''} voxels")
-    _check_writable(out_dir)
+    fileio.ensure_writable_dir(out_dir)
     sdf = compute_sdf(airway.mask, airway.affine)
     lap("sdf_s")
     tree = extract_centerline(airway.mask, sdf, centerline_config)

@@ -39,6 +39,26 @@ def _umask() -> int:
     return mask
 
 
+def ensure_writable_dir(path: str | Path, what: str = "output folder") -> None:
+    """Create the folder `path` if needed and check that files can be written in it, before any work.
+
+    Raises:
+        InputError: one sentence naming the folder when it is a file or cannot be created or written.
+    """
+    from bronchopt.errors import InputError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: the {what} is a file.")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"{path}: cannot write the {what} ({e.strerror or e}).") from None
+
+
 def write_text(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

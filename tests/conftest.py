@@ -21,6 +21,17 @@ def atm_path() -> Path:
     return ATM_PATH
 
 
+@pytest.fixture(scope="session")
+def atm_prepared(atm_path, tmp_path_factory):
+    """ATM_001 prepared once per session with the spacing override: (case dir, case.json info, log lines)."""
+    from bronchopt.case import prepare_case
+
+    out = tmp_path_factory.mktemp("atm") / "ATM_001"
+    logs: list[str] = []
+    info = prepare_case(atm_path, out, spacing=ATM_SPACING, log=logs.append)
+    return out, info, logs
+
+
 def write_nifti(path: Path, data: np.ndarray, affine: np.ndarray | None = None) -> Path:
     img = nib.Nifti1Image(data, np.eye(4) if affine is None else affine)
     nib.save(img, str(path))

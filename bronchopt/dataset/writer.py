@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -67,6 +66,7 @@ from bronchopt.case import CASE_FILES, load_case
 from bronchopt.dataset.sampling import (LEVELS, CenterlineSample, SamplingConfig, centerline_poses,
                                         grid_surface_points, quantize_pose, sample_initial_pose, spread_evenly)
 from bronchopt.errors import InputError
+from bronchopt.parallel import pool_context
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.se3 import rotation_angle
 from bronchopt.geometry.tum import write_tum
@@ -268,13 +268,7 @@ def _prepare_output(out: Path, settings: dict, resume: bool) -> bool:
         else:
             raise InputError(f"{out}: not an interrupted `bronchopt make-dataset` run (no {PARTIAL}/settings.json); "
                              f"choose a new --out.")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"{out}: cannot write the output folder ({e.strerror}).") from None
+    fileio.ensure_writable_dir(out)
     if resume:
         _remove_temporaries(out)
     fileio.write_json(partial, settings)
@@ -342,10 +336,7 @@ def _run_tasks(tasks: list[_Task], job: _CaseJob, config: DatasetConfig, workers
         finally:
             _STATE = None
             torch.set_num_threads(threads)
-    methods = mp.get_all_start_methods()
-    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
-    if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload([__name__])
+    ctx = pool_context(preload=[__name__])
     out = []
     chunk = max(1, min(8, len(tasks) // (4 * workers)))
     with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=args) as pool:

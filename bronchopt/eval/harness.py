@@ -13,7 +13,8 @@ SDF. Results (all written atomically, `summary.json` last):
     <out>/summary.md         the same as a table shaped like the paper's Table 2
     <out>/figures/           sample pairs (contours, depth-error maps) and error histograms
 
-Pairs run in a process pool (`workers`); every worker builds its own method instance and Embree scenes.
+Pairs run in a process pool (`workers`, see `bronchopt.parallel`); every worker builds its own method
+instance and Embree scenes.
 """
 
 from __future__ import annotations
@@ -21,8 +22,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import multiprocessing as mp
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,8 @@ from bronchopt.dataset.sampling import spread_evenly
 from bronchopt.errors import InputError
 from bronchopt.eval.metrics import pair_metrics, rotation_error_rad, translation_error_mm
 from bronchopt.eval.report import build_summary, summary_markdown
-from bronchopt.fileio import write_json, write_text
+from bronchopt.fileio import ensure_writable_dir, write_json, write_text
+from bronchopt.parallel import pool_context
 from bronchopt.geometry.tum import write_tum
 from bronchopt.register.base import Frame, check_result, make_method
 from bronchopt.render.raycast import Raycaster
@@ -118,18 +118,6 @@ def _score(pair: Pair) -> PairResult:
     return _WORKER(pair)
 
 
-def _check_output(out: Path) -> None:
-    """Fail before any work if `out` cannot be written."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: the results folder is a file.")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(f"{out}: cannot write the results there ({e.strerror or e}).") from None
-
 
 def csv_text(results: list[PairResult]) -> str:
     buf = io.StringIO()
@@ -153,7 +141,7 @@ def run_pairs(dataset: BenchmarkDataset, method_name: str, pairs: list[Pair], wo
     if workers <= 1 or len(pairs) < 2 * workers:
         scorer = _PairScorer(dataset, method_name)
         return [scorer(p) for p in tqdm(pairs, **bar)]
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+    ctx = pool_context(preload=[__name__])
     chunk = max(1, min(32, len(pairs) // (8 * workers)))
     with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), method_name)) as pool:
         return list(tqdm(pool.imap(_score, pairs, chunksize=chunk), **bar))
@@ -176,7 +164,7 @@ def evaluate(dataset_root: str | Path, method_name: str, out: str | Path, worker
         raise InputError("--workers and --pairs must be at least 1 and --figures at least 0.")
     dataset = load_dataset(dataset_root)
     make_method(method_name)  # an unknown name fails before any work
-    _check_output(out)
+    ensure_writable_dir(out, "results folder")
     pairs = spread_evenly(dataset.pairs(), max_pairs)
     if not pairs:
         raise InputError(f"{dataset.root}: the dataset has no pairs to evaluate.")

@@ -18,6 +18,7 @@ a failure (the pair stays in the denominator) and `summarize` leaves out of its 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,7 @@ import torch
 
 from bronchopt.anatomy.sdf import SDFGrid
 from bronchopt.geometry import se3
-from bronchopt.geometry.camera import Camera, backproject
+from bronchopt.geometry.camera import Camera
 
 # (translation mm, rotation rad) thresholds of the accuracy rates; a pair counts when both errors are
 # strictly below them.
@@ -162,10 +163,17 @@ def scale_invariant_log(d_p: Any, d_g: Any, valid: Any | None = None) -> float:
     return float(np.mean((g - g.mean()) ** 2))
 
 
+@lru_cache(maxsize=8)
+def _rays(camera: Camera) -> np.ndarray:
+    """`K^-1 [u, v, 1]` per pixel, `(H, W, 3)` float64 (read-only, cached per camera)."""
+    rays = camera.ray_directions(dtype=torch.float64).numpy()
+    rays.setflags(write=False)
+    return rays
+
+
 def _normals_and_weights(depth: np.ndarray, valid: np.ndarray, camera: Camera) -> tuple[np.ndarray, ...]:
     """Unit normals `(H, W, 3)`, weights `(H, W)` and where both are defined `(H, W)` bool, of one map."""
-    uv = camera.pixel_grid(dtype=torch.float64)
-    P = backproject(uv, torch.from_numpy(np.where(valid, depth, 0.0)), camera).numpy()
+    P = np.where(valid, depth, 0.0)[..., None] * _rays(camera)  # d K^-1 [u, v, 1]
     P_u, P_v = np.zeros_like(P), np.zeros_like(P)
     P_u[:, 1:-1] = 0.5 * (P[:, 2:] - P[:, :-2])
     P_v[1:-1, :] = 0.5 * (P[2:, :] - P[:-2, :])
@@ -174,12 +182,23 @@ def _normals_and_weights(depth: np.ndarray, valid: np.ndarray, camera: Camera) -
     ok = np.zeros_like(valid)
     ok[1:-1, 1:-1] = (valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2]
                       & valid[2:, 1:-1] & valid[:-2, 1:-1])
-    n = np.cross(P_u, P_v)
-    norm = np.linalg.norm(n, axis=-1)
+    n = _cross3(P_u, P_v)
+    norm = _norm3(n)
     ok &= norm > 0.0
     n = n / np.where(ok, norm, 1.0)[..., None]
-    w = 0.5 * (np.linalg.norm(P_u, axis=-1) + np.linalg.norm(P_v, axis=-1))
+    w = 0.5 * (_norm3(P_u) + _norm3(P_v))
     return n, w, ok
+
+
+# Explicit 3-vector operations: numpy's reductions over a length-3 last axis are several times slower.
+def _norm3(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2 + a[..., 2] ** 2)
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def normal_consistency(d_p: Any, d_g: Any, camera: Camera, valid: Any | None = None) -> float:
@@ -217,7 +236,8 @@ def normal_consistency(d_p: Any, d_g: Any, camera: Camera, valid: Any | None = N
     w = 0.5 * (w_p[use] + w_g[use])
     if not use.any() or w.sum() <= 0.0:
         return math.nan
-    cos = np.clip(np.sum(n_p[use] * n_g[use], axis=-1), -1.0, 1.0)
+    a, b = n_p[use], n_g[use]
+    cos = np.clip(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2], -1.0, 1.0)
     return float(np.sum(w * cos) / np.sum(w))
 
 

@@ -4,14 +4,11 @@ import numpy as np
 import pytest
 
 from bronchopt.case import load_case, prepare_case
-from tests.conftest import ATM_SPACING
 
 
 @pytest.fixture(scope="module")
-def atm_case(atm_path, tmp_path_factory):
-    out = tmp_path_factory.mktemp("atm") / "case"
-    logs: list[str] = []
-    info = prepare_case(atm_path, out, spacing=ATM_SPACING, log=logs.append)
+def atm_case(atm_prepared):
+    out, info, logs = atm_prepared
     return load_case(out), info, logs
 
 

@@ -172,13 +172,10 @@ def test_bad_inputs_raise(sphere):
 
 
 @pytest.fixture(scope="module")
-def atm_renderer_and_pose(atm_path, tmp_path_factory):
-    from bronchopt.case import load_case, prepare_case
-    from tests.conftest import ATM_SPACING
+def atm_renderer_and_pose(atm_prepared):
+    from bronchopt.case import load_case
 
-    out = tmp_path_factory.mktemp("atm_diff") / "case"
-    prepare_case(atm_path, out, spacing=ATM_SPACING, log=lambda _: None)
-    case = load_case(out)
+    case = load_case(atm_prepared[0])
     trachea = case.tree.by_id()[case.tree.root]
     p = trachea.points
     i = len(p) // 3

@@ -1,0 +1,54 @@
+"""What every benchmark script shares: the machine description at the head of its results, and timing."""
+
+from __future__ import annotations
+
+import os
+import platform
+import shlex
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+
+def machine_lines() -> list[str]:
+    """date, machine (platform, CPU model, cores, load), Python/torch and the command, one line each."""
+    import torch
+
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    return [
+        f"date:     {datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"machine:  {platform.platform()}; CPU {cpu}; nproc {os.cpu_count()}; load average {load}",
+        f"python:   {sys.version.split()[0]}, torch {torch.__version__} ({torch.get_num_threads()} thread(s))",
+        f"command:  {shlex.join([Path(sys.executable).name] + sys.argv)}",
+    ]
+
+
+def median_ms(fn, items, repeat: int = 1) -> float:
+    """Median wall time (ms) of `fn(item)` over the items (each run `repeat` times); one warm-up call."""
+    fn(items[0])
+    times = []
+    for item in items:
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn(item)
+            times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def write_results(text: str, path: Path) -> None:
+    """Print a results table and write it to `path` (benchmarks/results/...)."""
+    print(text, end="")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    print(f"written to {path}")
