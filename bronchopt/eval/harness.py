@@ -83,7 +83,9 @@ class _PairScorer:
     def __call__(self, pair: Pair) -> PairResult:
         case = self.dataset.cases[pair.case]
         anatomy = case.anatomy()
-        frame = Frame(case=pair.case, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
+        oracle = bool(getattr(self.method, "needs_true_depth", False))
+        frame = Frame(case=pair.case, frame_id=pair.frame_id, rgb=case.image(pair.frame_id),
+                      true_depth=case.depth(pair.frame_id) if oracle else None)
         T_init = pair.T_init.copy()
         t0 = time.perf_counter()
         result = self.method.register(frame, anatomy, T_init, case.camera)

@@ -5,7 +5,8 @@ A method is any object with
     register(frame: Frame, case: Case, T_init: np.ndarray (4, 4), camera: Camera) -> RegistrationResult
 
 It sees the frame's RGB image, the case's anatomy (mesh, centerline, SDF from the CT) and the initial
-pose; it never sees the ground truth. Methods are registered by name with `register_method`; the
+pose; it never sees the ground truth — except an *oracle* method (an upper bound for analysis), which
+declares `needs_true_depth = True` and then finds the true depth map in `frame.true_depth`. Methods are registered by name with `register_method`; the
 built-in ones are imported lazily, so listing them is cheap. A user's own method can also be named as
 `package.module:factory` without registering it.
 """
@@ -31,11 +32,13 @@ class Frame:
         case: name of the case (patient) it belongs to.
         frame_id: its id in the case.
         rgb: (H, W, 3) uint8 image.
+        true_depth: (H, W) float32 mm at the true pose, given only to oracle methods; None otherwise.
     """
 
     case: str
     frame_id: int
     rgb: np.ndarray
+    true_depth: np.ndarray | None = None
 
 
 @dataclass
