@@ -140,13 +140,23 @@ def run_pairs(dataset: BenchmarkDataset, method_name: str, pairs: list[Pair], wo
     """Score `pairs` with the method, in order. `workers > 1` uses a process pool."""
     bar = dict(total=len(pairs), desc=f"evaluate {method_name}", unit="pair", disable=not progress,
                dynamic_ncols=True)
-    if workers <= 1 or len(pairs) < 2 * workers:
-        scorer = _PairScorer(dataset, method_name)
-        return [scorer(p) for p in tqdm(pairs, **bar)]
-    ctx = pool_context(preload=[__name__])
-    chunk = max(1, min(32, len(pairs) // (8 * workers)))
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), method_name)) as pool:
-        return list(tqdm(pool.imap(_score, pairs, chunksize=chunk), **bar))
+    # The bar is closed (its line ended) before an error propagates, so the error prints on its own line.
+    with tqdm(**bar) as progress_bar:
+        if workers <= 1 or len(pairs) < 2 * workers:
+            scorer = _PairScorer(dataset, method_name)
+            results = []
+            for p in pairs:
+                results.append(scorer(p))
+                progress_bar.update(1)
+            return results
+        ctx = pool_context(preload=[__name__])
+        chunk = max(1, min(32, len(pairs) // (8 * workers)))
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), method_name)) as pool:
+            results = []
+            for r in pool.imap(_score, pairs, chunksize=chunk):
+                results.append(r)
+                progress_bar.update(1)
+            return results
 
 
 def evaluate(dataset_root: str | Path, method_name: str, out: str | Path, workers: int = 1,

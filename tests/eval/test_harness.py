@@ -140,3 +140,37 @@ def test_cli_compare_and_errors(bench, init_results, tmp_path, capsys):
     assert main(["evaluate", str(bench), "--method", "init", "--out", str(blocker / "r")]) == 2  # unwritable
     err = capsys.readouterr().err
     assert "Traceback" not in err
+
+
+def test_bad_dataset_files_fail_cleanly(bench, tmp_path, capsys):
+    """A corrupt PNG, a NaN pairs row or a missing case file: one sentence, exit 2, no results."""
+    import shutil
+
+    def broken(name, damage):
+        copy = tmp_path / name
+        shutil.copytree(bench, copy, copy_function=shutil.copy)
+        case_dir = next(p for p in copy.iterdir() if p.is_dir())
+        damage(case_dir)
+        return copy
+
+    def corrupt_png(case_dir):
+        first = sorted((case_dir / "images").iterdir())[0]
+        first.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+
+    def nan_row(case_dir):
+        lines = (case_dir / "pairs.csv").read_text().splitlines()
+        fields = lines[1].split(",")
+        fields[6] = "nan"
+        lines[1] = ",".join(fields)
+        (case_dir / "pairs.csv").write_text("\n".join(lines) + "\n")
+
+    for name, damage, words in (("png", corrupt_png, ".png"), ("nan", nan_row, "pairs.csv"),
+                                ("mesh", lambda c: (c / "mesh.ply").unlink(), "mesh.ply")):
+        data = broken(name, damage)
+        out = tmp_path / f"out_{name}"
+        assert main(["evaluate", str(data), "--method", "init", "--out", str(out), "--workers", "1"]) == 2
+        err = capsys.readouterr().err
+        errors = [line for line in err.splitlines() if "error:" in line]
+        assert len(errors) == 1 and errors[0].startswith("bronchopt evaluate: error:") and words in errors[0]
+        assert "Traceback" not in err
+        assert not (out / "summary.json").exists() and not (out / "pairs.csv").exists()

@@ -1,0 +1,1 @@
+"""Networks: one file per network (depth_net.py: monocular relative depth)."""

@@ -1,0 +1,259 @@
+"""Monocular relative depth from a bronchoscope frame (DESIGN §5 "Depth estimator").
+
+The DiffRend refiner compares the depth rendered at a pose with a pseudo depth `d_e` estimated from the
+RGB frame, after normalising both (`norm(d)`), so the estimator only has to be right **up to scale**.
+Any object with this contract is a depth estimator (`DepthEstimator`):
+
+    estimator(rgb: (B, 3, H, W) float in [0, 1]) -> (B, H, W) float, > 0, relative depth
+
+The depth is z-depth along the optical axis (DESIGN §3) up to an unknown positive factor per image: a
+larger value is farther. It is computed without gradient and does not edit its input.
+
+The shipped estimator is `DepthNet`, a small U-Net (about 0.9 M parameters) trained on rendered
+phantom frames only (`bronchopt train depth`). It works at `DepthNetConfig.size` (128 x 128): a frame
+of another size is resized in (bilinear, antialiased; a non-square frame is stretched) and the
+log-depth resized back. The network predicts log-depth up to a shift; the estimator removes each
+image's mean log-depth and returns `exp`, so its output has geometric mean 1 over the image.
+
+    from bronchopt.models.depth_net import load_depth_estimator
+    estimate = load_depth_estimator()            # the shipped checkpoint, CPU, eval mode
+    d_e = estimate(rgb)                          # (B, H, W) relative depth
+
+Another estimator plugs in by being such a callable, e.g. a MiDaS-like network, which predicts
+*inverse* relative depth at its own resolution:
+
+    class MidasEstimator:
+        def __init__(self, net): self.net = net.eval()
+        @torch.no_grad()
+        def __call__(self, rgb):                                   # (B, 3, H, W) in [0, 1]
+            x = F.interpolate(rgb, size=(384, 384), mode="bilinear", align_corners=False)
+            inv = self.net((x - 0.5) / 0.5)                        # (B, 384, 384) inverse depth
+            inv = F.interpolate(inv[:, None], size=rgb.shape[-2:], mode="bilinear")[:, 0]
+            return 1.0 / inv.clamp_min(1e-6)                       # positive, relative
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from bronchopt.errors import InputError
+
+__all__ = [
+    "DepthEstimator",
+    "DepthNetConfig",
+    "DepthNet",
+    "DepthNetOutput",
+    "DepthNetEstimator",
+    "load_depth_estimator",
+    "save_depth_net",
+    "resize_rgb",
+    "parameter_count",
+    "SHIPPED_CHECKPOINT",
+    "CHECKPOINT_FORMAT",
+]
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "depth_net.pt"
+CHECKPOINT_FORMAT = "bronchopt-depth-net/1"
+
+
+@runtime_checkable
+class DepthEstimator(Protocol):
+    """Anything that maps RGB frames to positive relative depth of the same size.
+
+    `__call__(rgb)`: rgb `(B, 3, H, W)` float in [0, 1] -> `(B, H, W)` float, every value > 0 and
+    finite, z-depth up to a positive factor per image (farther is larger). No gradient is needed; the
+    input must not be modified.
+    """
+
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class DepthNetConfig:
+    """Architecture of `DepthNet` (saved inside every checkpoint).
+
+    Attributes:
+        size: side (px) of the square frame the network sees; must be a multiple of 2^len(channels).
+        channels: feature widths of the encoder levels, at 1/2, 1/4, ... of `size`; the decoder mirrors them.
+        head_channels: width of the full-resolution refinement that sees the RGB frame again.
+    """
+
+    size: int = 128
+    channels: tuple[int, ...] = (16, 32, 64, 96, 128)
+    head_channels: int = 8
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        if len(self.channels) < 2 or min(self.channels) < 1 or self.head_channels < 1:
+            raise ValueError("DepthNetConfig needs at least two positive encoder widths and a positive head width")
+        if self.size < 2 ** len(self.channels) or self.size % 2 ** len(self.channels):
+            raise ValueError(f"size must be a positive multiple of {2 ** len(self.channels)}, got {self.size}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DepthNetConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown DepthNetConfig key(s): {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class DepthNetOutput:
+    """Result of `DepthNet.forward`.
+
+    Attributes:
+        log_depth: (B, S, S) log relative depth, defined up to an additive constant per image.
+    """
+
+    log_depth: torch.Tensor
+
+    @property
+    def depth(self) -> torch.Tensor:
+        """(B, S, S) positive relative depth with geometric mean 1 per image."""
+        z = self.log_depth
+        return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True))
+
+
+def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Up(nn.Module):
+    """Bilinear x2, concatenate the skip connection, two 3x3 convolutions."""
+
+    def __init__(self, cin: int, cskip: int, cout: int) -> None:
+        super().__init__()
+        self.block = nn.Sequential(_conv_bn_relu(cin + cskip, cout), _conv_bn_relu(cout, cout))
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.block(torch.cat([x, skip], dim=1))
+
+
+class DepthNet(nn.Module):
+    """U-Net from an RGB frame to log relative depth.
+
+    The first convolution has stride 2, so the deepest features are at `size / 2^len(channels)` and the
+    widest decoder output at `size / 2`; a light head at full resolution (upsampled features and the
+    RGB frame) sharpens the depth edges (carina, bifurcation ridges).
+    """
+
+    def __init__(self, config: DepthNetConfig = DepthNetConfig()) -> None:
+        super().__init__()
+        self.config = config
+        ch = config.channels
+        self.down = nn.ModuleList()
+        cin = 3
+        for c in ch:
+            self.down.append(nn.Sequential(_conv_bn_relu(cin, c, stride=2), _conv_bn_relu(c, c)))
+            cin = c
+        self.up = nn.ModuleList(_Up(ch[i + 1], ch[i], ch[i]) for i in reversed(range(len(ch) - 1)))
+        self.head = nn.Sequential(_conv_bn_relu(ch[0] + 3, config.head_channels),
+                                  nn.Conv2d(config.head_channels, 1, 3, padding=1))
+
+    def forward(self, rgb: torch.Tensor) -> DepthNetOutput:
+        """rgb: (B, 3, S, S) float in [0, 1], S = `config.size` -> `DepthNetOutput` (B, S, S)."""
+        # Centre the input so the first layer's biasless convolutions see zero-mean data.
+        x = rgb - 0.5
+        skips = []
+        for block in self.down:
+            x = block(x)
+            skips.append(x)
+        for up, skip in zip(self.up, reversed(skips[:-1])):
+            x = up(x, skip)
+        x = F.interpolate(x, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+        return DepthNetOutput(log_depth=self.head(torch.cat([x, rgb - 0.5], dim=1))[:, 0])
+
+
+def resize_rgb(rgb: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, 3, size, size), bilinear with antialiasing (identity when already that size)."""
+    if tuple(rgb.shape[-2:]) == (size, size):
+        return rgb
+    return F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+class DepthNetEstimator:
+    """A `DepthEstimator` around a `DepthNet`: resizes in and out, no gradient, never edits its input.
+
+    Args:
+        net: the network; it is put in eval mode.
+    """
+
+    def __init__(self, net: DepthNet) -> None:
+        self.net = net.eval()
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    def to(self, device: str | torch.device) -> "DepthNetEstimator":
+        self.net.to(device)
+        return self
+
+    @torch.no_grad()
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
+        """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image.
+
+        Runs on the network's device and returns on the input's device, in float32.
+        """
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
+        H, W = rgb.shape[-2:]
+        x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
+        z = self.net(x).log_depth
+        if (H, W) != tuple(z.shape[-2:]):
+            z = F.interpolate(z[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
+
+
+def save_depth_net(net: DepthNet, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
+    """Write an inference checkpoint: format, architecture, weights (float16 when `half`), `meta`."""
+    from bronchopt.fileio import atomic_path
+
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
+             for k, v in net.state_dict().items()}
+    payload = {"format": CHECKPOINT_FORMAT, "config": asdict(net.config), "state_dict": state,
+               "meta": meta or {}}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
+    """Load a `DepthNet` checkpoint as a `DepthEstimator` (CPU, eval mode, no gradient).
+
+    Args:
+        path: a file written by `save_depth_net` (e.g. `RUN_DIR/depth_net.pt` of `bronchopt train
+            depth`); None = the checkpoint shipped in `bronchopt/weights/depth_net.pt`.
+    Raises:
+        InputError: the file is missing or is not a depth-network checkpoint.
+    """
+    path = SHIPPED_CHECKPOINT if path is None else Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such depth-network checkpoint.")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for a corrupt or foreign file
+        raise InputError(f"{path}: cannot read the depth-network checkpoint ({type(e).__name__}).") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (write one with `bronchopt train depth`).")
+    try:
+        config = DepthNetConfig.from_dict(payload["config"])
+        net = DepthNet(config)
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise InputError(f"{path}: the checkpoint does not match the DepthNet architecture ({e}).") from None
+    return DepthNetEstimator(net)
+
+
+def parameter_count(net: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)
+
