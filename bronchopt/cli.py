@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_make_dataset_parser(sub)
     add_validate_dataset_parser(sub)
+    from bronchopt.train.depth import add_train_parser
+
+    add_train_parser(sub)
 
     p = sub.add_parser("evaluate", help="run a registration method on a dataset and score it (or --compare results)")
     p.add_argument("dataset", type=Path, nargs="?", help="dataset folder written by make-dataset")

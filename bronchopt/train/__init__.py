@@ -1,0 +1,1 @@
+"""Training: the one trainer loop (`loop.py`) and a small module per task (e.g. `depth.py`)."""

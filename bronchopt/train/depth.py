@@ -1,0 +1,397 @@
+"""Train the monocular depth estimator (`bronchopt train depth`; network in `models/depth_net.py`).
+
+Data: dataset folders written by `bronchopt make-dataset` (train mode gives two views per pair, the
+frame at the ground-truth pose, images/ + depths/, and the view at the initial pose, images_init/ +
+depths_init/; both are used; a benchmark-mode folder gives its frames). Train on procedural phantoms
+only: a real case used for evaluation must never be in the training data. Every view is resized once
+to `size x size` (RGB bilinear with antialiasing, then 8-bit; depth by averaging log-depth over the
+valid pixels under each output pixel, 0 where fewer than half are valid) and kept in memory
+(about 80 KB per view at 128 px).
+
+Loss, on `g = z - log d` over the pixels with a surface (`z`: predicted log-depth, `d`: true depth):
+
+    L = SI + w_grad * GM
+    SI = mean(g^2) - mean(g)^2                          per image (Eigen et al. 2014, lambda = 1)
+    GM = 1/S sum_s mean(|dg/dx| + |dg/dy|)  at scales s = 1, 2, 4, ... (MiDaS's gradient matching)
+
+Both terms are unchanged when the prediction or the target is multiplied by a positive factor (a
+shift of `z` or of `log d`), so the network learns depth up to scale, which is all the refiner needs.
+
+Augmentation (training batches only, per image, from the loop's generator): one of the 8 flips and
+quarter turns (the camera rolls freely in the airway, and the principal point is near the centre),
+brightness gain, gamma, per-channel gain, gaussian sensor noise.
+
+Run folder (see `train/loop.py`) plus `depth_net.pt` (the best epoch's weights in float16, the file
+`load_depth_estimator(path)` reads; copy it to `bronchopt/weights/` to ship it) and `depth_net.json`
+(how it was made: data, settings, epochs, losses, training time, parameter count).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import Dataset
+
+from bronchopt import fileio
+from bronchopt.dataset.reader import BenchmarkDataset, load_dataset
+from bronchopt.errors import InputError
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, parameter_count, resize_rgb, save_depth_net
+from bronchopt.train.loop import BEST, StepOutput, TrainConfig, fit, load_checkpoint
+
+__all__ = [
+    "DepthTaskConfig",
+    "DepthViews",
+    "DepthTask",
+    "si_log_loss",
+    "gradient_matching_loss",
+    "resize_depth",
+    "train_depth",
+    "add_train_parser",
+    "add_train_depth_parser",
+]
+
+EXPORT = "depth_net.pt"
+# The shipped network's recipe (about 25 min on one CPU thread for ~14k views); the CLI's default.
+DEFAULT_EPOCHS = 6
+
+
+@dataclass(frozen=True)
+class DepthTaskConfig:
+    """Settings of the depth task (saved in config.json with the loop's `TrainConfig`).
+
+    Attributes:
+        net: architecture; `net.size` is the side the views are resized to.
+        grad_weight: weight of the gradient-matching term (0 = SI only).
+        grad_scales: number of scales of the gradient-matching term (1, 1/2, 1/4, ...).
+        init_views: also train on the views at the initial poses of train-mode datasets.
+        augment: flips / quarter turns and photometric jitter on training batches.
+        gain_range, gamma_range, channel_gain_range: photometric jitter, drawn log-uniformly per image.
+        noise_sigma_max: gaussian noise sigma drawn uniformly in [0, this] per image.
+    """
+
+    net: DepthNetConfig = field(default_factory=DepthNetConfig)
+    grad_weight: float = 0.5
+    grad_scales: int = 4
+    init_views: bool = True
+    augment: bool = True
+    gain_range: tuple[float, float] = (0.7, 1.3)
+    gamma_range: tuple[float, float] = (0.75, 1.33)
+    channel_gain_range: tuple[float, float] = (0.9, 1.1)
+    noise_sigma_max: float = 0.02
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net"] = asdict(self.net)
+        return d
+
+
+# --- losses ----------------------------------------------------------------------------------------
+
+def _log_residual(log_pred: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """g = log_pred - log depth (0 where invalid) and the valid mask, (B, H, W), float32 or wider."""
+    if log_pred.shape != depth.shape or log_pred.ndim != 3:
+        raise ValueError(f"log_pred and depth must both be (B, H, W), got {tuple(log_pred.shape)} "
+                         f"and {tuple(depth.shape)}")
+    dtype = torch.promote_types(torch.promote_types(log_pred.dtype, depth.dtype), torch.float32)
+    valid = (depth > 0) & torch.isfinite(depth)
+    g = torch.where(valid, log_pred.to(dtype) - torch.log(torch.where(valid, depth, 1.0).to(dtype)), 0.0)
+    return g, valid.to(dtype)
+
+
+def si_log_loss(log_pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Scale-invariant log loss (Eigen 2014, lambda = 1), mean over the batch.
+
+    Args:
+        log_pred: (B, H, W) predicted log-depth (any additive constant).
+        depth: (B, H, W) true depth mm (or any positive scale), 0 where there is no surface.
+    Returns:
+        Scalar: per image `mean(g^2) - mean(g)^2` over its valid pixels, `g = log_pred - log depth`,
+        averaged over the images that have a valid pixel (0 if none has).
+    """
+    g, v = _log_residual(log_pred, depth)
+    n = v.sum(dim=(1, 2))
+    has = n > 0
+    n = n.clamp_min(1.0)
+    mean = (g * v).sum(dim=(1, 2)) / n
+    var = (((g - mean[:, None, None]) ** 2) * v).sum(dim=(1, 2)) / n
+    return (var * has).sum() / has.sum().clamp_min(1)
+
+
+def gradient_matching_loss(log_pred: torch.Tensor, depth: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """Multi-scale gradient matching on the log residual (Ranftl et al., MiDaS), mean over the batch.
+
+    At scale `s` (every 2^s-th pixel) the mean of `|g(x+1) - g(x)|` over horizontally adjacent pairs of
+    valid pixels plus the same vertically; averaged over the scales. Invariant to a positive scale of
+    either map, since a constant in `g` cancels in its differences.
+
+    Args:
+        log_pred, depth: as in `si_log_loss`.
+        scales: number of scales (>= 1).
+    """
+    g, v = _log_residual(log_pred, depth)
+    total = g.new_zeros(())
+    for s in range(scales):
+        step = 2 ** s
+        gs, vs = g[:, ::step, ::step], v[:, ::step, ::step]
+        dx = (gs[:, :, 1:] - gs[:, :, :-1]).abs() * vs[:, :, 1:] * vs[:, :, :-1]
+        dy = (gs[:, 1:, :] - gs[:, :-1, :]).abs() * vs[:, 1:, :] * vs[:, :-1, :]
+        n = (vs[:, :, 1:] * vs[:, :, :-1]).sum() + (vs[:, 1:, :] * vs[:, :-1, :]).sum()
+        total = total + (dx.sum() + dy.sum()) / n.clamp_min(1.0)
+    return total / scales
+
+
+# --- data ------------------------------------------------------------------------------------------
+
+def resize_depth(depth: torch.Tensor, size: int) -> torch.Tensor:
+    """(H, W) depth mm, 0 = no surface -> (size, size): mean log-depth over each output pixel's valid
+    input pixels ("area" footprints), 0 where fewer than half of them are valid."""
+    if tuple(depth.shape) == (size, size):
+        return depth.clone()
+    valid = (depth > 0).float()[None, None]
+    z = torch.log(torch.where(depth > 0, depth, 1.0))[None, None] * valid
+    zs = F.interpolate(z, size=(size, size), mode="area")
+    vs = F.interpolate(valid, size=(size, size), mode="area")
+    return torch.where(vs > 0.5, torch.exp(zs / vs.clamp_min(1e-6)), 0.0)[0, 0]
+
+
+class DepthViews(Dataset):
+    """Every view (RGB + true depth) of some dataset folders, resized to `size`, cached in memory.
+
+    Each item: rgb (3, S, S) float32 in [0, 1]; depth (S, S) float32 mm, 0 = no surface.
+
+    Args:
+        datasets: loaded dataset folders.
+        size: output side in px.
+        init_views: include the initial-pose views of train-mode datasets.
+        cases: per dataset, the case names to use (None = all).
+    """
+
+    def __init__(self, datasets: Sequence[BenchmarkDataset], size: int, init_views: bool = True,
+                 cases: Sequence[Sequence[str] | None] | None = None) -> None:
+        self.size = size
+        self.views: list[tuple[BenchmarkDataset, str, str, int]] = []
+        for i, ds in enumerate(datasets):
+            keep = None if cases is None else cases[i]
+            for name, case in ds.cases.items():
+                if keep is not None and name not in keep:
+                    continue
+                self.views += [(ds, name, "frame", f) for f in case.poses]
+                if init_views and ds.mode == "train":
+                    self.views += [(ds, name, "init", p.pair_id) for p in case.pairs]
+        self._cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def _load(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ds, name, kind, key = self.views[index]
+        case = ds.cases[name]
+        rgb = case.image(key) if kind == "frame" else case.init_image(key)
+        depth = case.depth(key) if kind == "frame" else case.init_depth(key)
+        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+        x = (resize_rgb(x, self.size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
+        return x, resize_depth(torch.from_numpy(depth), self.size).half()
+
+    def __getitem__(self, index: int) -> dict:
+        if index not in self._cache:
+            self._cache[index] = self._load(index)
+        rgb, depth = self._cache[index]
+        return {"rgb": rgb.float() / 255.0, "depth": depth.float()}
+
+
+# --- the task --------------------------------------------------------------------------------------
+
+class DepthTask:
+    """Loss of the depth network on a batch {rgb (B, 3, S, S), depth (B, S, S) mm}."""
+
+    def __init__(self, config: DepthTaskConfig) -> None:
+        self.config = config
+
+    def loss(self, model: nn.Module, batch: dict, generator: torch.Generator | None) -> StepOutput:
+        rgb, depth = batch["rgb"], batch["depth"]
+        if generator is not None and self.config.augment:
+            rgb, depth = self.augment(rgb, depth, generator)
+        log_pred = model(rgb).log_depth.float()
+        si = si_log_loss(log_pred, depth)
+        gm = gradient_matching_loss(log_pred, depth, self.config.grad_scales)
+        loss = si + self.config.grad_weight * gm
+        return StepOutput(loss=loss, metrics={"si": float(si.detach()), "grad": float(gm.detach())})
+
+    def augment(self, rgb: torch.Tensor, depth: torch.Tensor,
+                generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """New tensors: a random flip / quarter turn per image (both maps), photometric jitter (RGB)."""
+        c = self.config
+        B = rgb.shape[0]
+
+        def log_uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
+            u = torch.rand(*shape, generator=generator)
+            return torch.exp(math.log(lo) + u * (math.log(hi) - math.log(lo))).to(rgb.device)
+
+        turns = torch.randint(0, 4, (B,), generator=generator).tolist()
+        flips = torch.randint(0, 2, (B,), generator=generator).tolist()
+        gain = log_uniform(*c.gain_range, B, 1, 1, 1)
+        gamma = log_uniform(*c.gamma_range, B, 1, 1, 1)
+        channel = log_uniform(*c.channel_gain_range, B, 3, 1, 1)
+        sigma = (torch.rand(B, 1, 1, 1, generator=generator) * c.noise_sigma_max).to(rgb.device)
+        noise = torch.randn(rgb.shape, generator=generator).to(rgb.device)
+        out_rgb, out_depth = [], []
+        for i in range(B):
+            x, d = rgb[i], depth[i]
+            if flips[i]:
+                x, d = x.flip(-1), d.flip(-1)
+            out_rgb.append(torch.rot90(x, turns[i], dims=(-2, -1)))
+            out_depth.append(torch.rot90(d, turns[i], dims=(-2, -1)))
+        x = torch.stack(out_rgb)
+        x = (x * gain * channel).clamp(0.0, 1.0) ** gamma + sigma * noise
+        return x.clamp(0.0, 1.0).contiguous(), torch.stack(out_depth).contiguous()
+
+
+# --- the run ---------------------------------------------------------------------------------------
+
+def _load_all(dirs: Sequence[str | Path], what: str) -> list[BenchmarkDataset]:
+    out = []
+    for d in dirs:
+        if not Path(d).is_dir():
+            raise InputError(f"{d}: no such {what} folder.")
+        out.append(load_dataset(d))
+    return out
+
+
+def _data_summary(datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[str] | None]) -> list[dict]:
+    return [{"root": str(Path(ds.root).resolve()), "mode": ds.mode,
+             "cases": [c for c in ds.cases if keep is None or c in keep],
+             "seed": ds.meta.get("seed"),
+             "appearance_seed": ds.meta.get("generator", {}).get("appearance", {}).get("texture_seed")}
+            for ds, keep in zip(datasets, cases)]
+
+
+def train_depth(
+    data: Sequence[str | Path],
+    out: str | Path,
+    val: Sequence[str | Path] | None = None,
+    train_config: TrainConfig = TrainConfig(),
+    task_config: DepthTaskConfig = DepthTaskConfig(),
+    resume: bool = False,
+    progress: bool = True,
+    stop_after_steps: int | None = None,
+) -> dict:
+    """Train a `DepthNet`; write the run folder and `<out>/depth_net.pt`; return depth_net.json's content.
+
+    Args:
+        data: training dataset folders (`bronchopt make-dataset`, phantoms only).
+        out: run folder (new or empty, unless `resume`).
+        val: validation dataset folders; None = hold out the last case of the last `data` folder when
+            the data have at least two cases, else no validation (the last epoch is exported).
+        train_config, task_config: the loop's and the task's settings.
+        resume: continue the run in `out` (same settings and data).
+        progress: progress bar.
+        stop_after_steps: stop after this many steps in this call (see `fit`); nothing is exported
+            until the last epoch has finished.
+    Raises:
+        InputError: a folder that is not a finished dataset, no training view, a bad setting, or a
+            run folder that holds another run.
+    """
+    if not data:
+        raise InputError("Give at least one training dataset folder with --data.")
+    train_sets = _load_all(data, "training dataset")
+    train_cases: list[Sequence[str] | None] = [None] * len(train_sets)
+    if val:
+        val_sets, val_cases = _load_all(val, "validation dataset"), [None] * len(val)
+    elif sum(len(ds.cases) for ds in train_sets) >= 2:
+        last = train_sets[-1]
+        held = list(last.cases)[-1]
+        if len(last.cases) == 1:
+            val_sets, val_cases = [train_sets.pop()], [None]
+            train_cases.pop()
+        else:
+            val_sets, val_cases = [last], [[held]]
+            train_cases[-1] = [c for c in last.cases if c != held]
+    else:
+        val_sets, val_cases = [], []
+    size = task_config.net.size
+    train_views = DepthViews(train_sets, size, task_config.init_views, train_cases)
+    val_views = DepthViews(val_sets, size, task_config.init_views, val_cases) if val_sets else None
+    if not len(train_views):
+        raise InputError("The training datasets hold no frame.")
+    config = {"task": "depth", "train": asdict(train_config), "depth": task_config.to_dict(),
+              "data": _data_summary(train_sets, train_cases), "val": _data_summary(val_sets, val_cases),
+              "views": {"train": len(train_views), "val": len(val_views) if val_views else 0}}
+    torch.manual_seed(train_config.seed)
+    net = DepthNet(task_config.net)
+    history = fit(net, DepthTask(task_config), train_views, val_views, train_config, out, config,
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train depth")
+    if len(history.epochs) < train_config.epochs:
+        return {}
+    best = load_checkpoint(out, BEST)
+    net.load_state_dict(best["model"])
+    meta = {
+        "format": "bronchopt-depth-net-meta/1", "parameters": parameter_count(net),
+        "best_epoch": best["epoch"], "best": best["record"], "epochs": history.epochs,
+        "train_seconds": round(history.seconds, 1), "threads": train_config.threads,
+        "machine": f"{platform.platform()}; {os.cpu_count()} CPU(s); torch {torch.__version__}", "config": config,
+    }
+    save_depth_net(net.cpu(), Path(out) / EXPORT, meta={k: meta[k] for k in ("parameters", "best_epoch",
+                                                                              "train_seconds")})
+    fileio.write_json(Path(out) / "depth_net.json", meta)
+    return meta
+
+
+# --- command line ----------------------------------------------------------------------------------
+
+def add_train_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `bronchopt train` (with its task sub-commands, so far `depth`) on argparse subparsers."""
+    p = subparsers.add_parser("train", help="train a network (depth, ...) on rendered datasets")
+    tasks = p.add_subparsers(dest="task", required=True, metavar="TASK")
+    add_train_depth_parser(tasks)
+    return p
+
+
+def add_train_depth_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `depth` on the subparsers of `bronchopt train`."""
+    d = TrainConfig()
+    p = subparsers.add_parser("depth", help="monocular relative-depth network (scale-invariant loss)",
+                              description="Train the depth estimator on phantom datasets; writes RUN_DIR with "
+                                          "checkpoint.pt (resumable), config.json, loss.png and depth_net.pt.")
+    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
+                   help="training dataset folder(s) from `bronchopt make-dataset` (phantoms only)")
+    p.add_argument("--val", type=Path, nargs="+", metavar="DIR",
+                   help="validation dataset folder(s) (default: the last case of the data is held out)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder to write (new or empty)")
+    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS,
+                   help=f"passes over the training views (default {DEFAULT_EPOCHS})")
+    p.add_argument("--batch", type=int, default=d.batch_size, help=f"views per step (default {d.batch_size})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
+    p.add_argument("--size", type=int, default=DepthNetConfig().size,
+                   help=f"side the network works at, a multiple of 32 (default {DepthNetConfig().size})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of weights, batch order, augmentation (default {d.seed})")
+    p.add_argument("--threads", type=int, default=d.threads, help=f"torch CPU threads (default {d.threads})")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device, help="default auto")
+    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
+    p.set_defaults(func=run_train_depth)
+    return p
+
+
+def run_train_depth(args: argparse.Namespace) -> None:
+    try:
+        net = DepthNetConfig(size=args.size)
+    except ValueError as e:
+        raise InputError(f"Bad --size: {e}.") from None
+    train_config = TrainConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                               threads=args.threads, device=args.device, amp=not args.no_amp)
+    meta = train_depth(args.data, args.out, val=args.val, train_config=train_config,
+                       task_config=DepthTaskConfig(net=net), resume=args.resume)
+    best = meta["best"]
+    val = f", validation loss {best['val_loss']:.4f} (SI {best['val_si']:.4f})" if best.get("val_loss") is not None else ""
+    print(f"trained {meta['parameters']} parameters in {meta['train_seconds']:.0f} s; best epoch "
+          f"{meta['best_epoch']}{val} -> {Path(args.out) / EXPORT} (config.json, loss.png beside it)")
+

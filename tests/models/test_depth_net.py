@@ -1,0 +1,86 @@
+"""DepthNet and the DepthEstimator interface: shapes, positivity, resizing, checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bronchopt.errors import InputError
+from bronchopt.models.depth_net import (SHIPPED_CHECKPOINT, DepthEstimator, DepthNet, DepthNetConfig,
+                                        DepthNetEstimator, load_depth_estimator, parameter_count, save_depth_net)
+
+SMALL = DepthNetConfig(size=32, channels=(4, 8, 8), head_channels=4)
+
+
+@pytest.fixture(scope="module")
+def shipped() -> DepthEstimator:
+    return load_depth_estimator()
+
+
+@pytest.mark.parametrize("shape", [(128, 128), (200, 200), (64, 96), (37, 51)])
+def test_estimator_shape_and_positivity(shape):
+    torch.manual_seed(0)
+    est = DepthNetEstimator(DepthNet(SMALL))
+    rgb = torch.rand(2, 3, *shape)
+    before = rgb.clone()
+    d = est(rgb)
+    assert d.shape == (2, *shape) and d.dtype == torch.float32
+    assert torch.isfinite(d).all() and (d > 0).all()
+    assert torch.equal(rgb, before)  # the input is not edited
+    assert not d.requires_grad
+    # geometric mean 1 per image (at the working size; resizing out keeps it close)
+    assert torch.allclose(torch.log(d).mean(dim=(1, 2)), torch.zeros(2), atol=0.05)
+
+
+def test_forward_output_and_validation():
+    net = DepthNet(SMALL)
+    out = net(torch.rand(3, 3, 32, 32))
+    assert out.log_depth.shape == (3, 32, 32)
+    assert torch.allclose(torch.log(out.depth).mean(dim=(1, 2)), torch.zeros(3), atol=1e-5)
+    with pytest.raises(ValueError):
+        DepthNetEstimator(net)(torch.rand(3, 32, 32))
+    with pytest.raises(ValueError):
+        DepthNetConfig(size=100)  # not a multiple of 32
+    with pytest.raises(ValueError):
+        DepthNetConfig.from_dict({"size": 128, "width": 3})
+
+
+def test_default_size_is_small():
+    n = parameter_count(DepthNet())
+    assert 0.5e6 <= n <= 1.5e6
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(1)
+    net = DepthNet(SMALL).eval()
+    path = tmp_path / "d.pt"
+    save_depth_net(net, path, meta={"note": "test"}, half=False)
+    est = load_depth_estimator(path)
+    rgb = torch.rand(1, 3, 32, 32)
+    assert torch.allclose(est(rgb), DepthNetEstimator(net)(rgb), atol=1e-6)
+    save_depth_net(net, path, half=True)
+    assert torch.allclose(load_depth_estimator(path)(rgb), DepthNetEstimator(net)(rgb), rtol=2e-2)
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(InputError):
+        load_depth_estimator(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError):
+        load_depth_estimator(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(InputError):
+        load_depth_estimator(other)
+
+
+def test_shipped_checkpoint(shipped):
+    assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 5 * 1024 * 1024
+    assert SHIPPED_CHECKPOINT.with_suffix(".json").is_file()
+    assert isinstance(shipped, DepthEstimator)
+    net = shipped.net
+    assert not net.training and shipped.device.type == "cpu"
+    assert all(not p.requires_grad or p.grad is None for p in net.parameters())
+    d = shipped(torch.rand(1, 3, 200, 200))
+    assert d.shape == (1, 200, 200) and (d > 0).all()

@@ -1,0 +1,106 @@
+"""The trainer loop: determinism, resumption to the bit, run-folder checks."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+from bronchopt.errors import InputError
+from bronchopt.train.loop import BEST, CHECKPOINT, StepOutput, TrainConfig, fit, load_checkpoint
+
+
+class Toy(Dataset):
+    """y = x . w + noise, 40 samples of 6 features."""
+
+    def __init__(self, n: int = 40) -> None:
+        g = torch.Generator().manual_seed(123)
+        self.x = torch.randn(n, 6, generator=g)
+        self.y = self.x @ torch.arange(1.0, 7.0) + 0.1 * torch.randn(n, generator=g)
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"x": self.x[i], "y": self.y[i]}
+
+
+class ToyTask:
+    """MSE with input jitter from the loop's generator (so its state matters for resumption)."""
+
+    def loss(self, model, batch, generator):
+        x = batch["x"]
+        if generator is not None:
+            x = x + 0.05 * torch.randn(x.shape, generator=generator)
+        err = model(x)[:, 0] - batch["y"]
+        return StepOutput(loss=(err ** 2).mean(), metrics={"mae": float(err.detach().abs().mean())})
+
+
+def toy_model(seed: int) -> nn.Module:
+    torch.manual_seed(seed)
+    # dropout draws from the global RNG, whose state the checkpoint must carry too
+    return nn.Sequential(nn.Linear(6, 16), nn.ReLU(), nn.Dropout(0.2), nn.Linear(16, 1))
+
+
+def run(tmp, seed=0, epochs=3, resume=False, stop=None, config_extra=None):
+    cfg = TrainConfig(epochs=epochs, batch_size=8, lr=1e-2, warmup_steps=2, seed=seed, amp=False, checkpoint_every=0)
+    config = {"train": asdict(cfg), **(config_extra or {})}
+    model = toy_model(seed)
+    hist = fit(model, ToyTask(), Toy(), Toy(16), cfg, tmp, config, resume=resume, progress=False,
+               stop_after_steps=stop)
+    return hist, model
+
+
+def test_resume_matches_uninterrupted_run(tmp_path):
+    full, m_full = run(tmp_path / "a")
+    assert len(full.step_loss) == 3 * 5 and len(full.epochs) == 3
+    part, _ = run(tmp_path / "b", stop=7)  # stops mid epoch 2, after writing a checkpoint
+    assert len(part.step_loss) == 7 and len(part.epochs) == 1
+    assert load_checkpoint(tmp_path / "b")["step_in_epoch"] == 2
+    resumed, m_res = run(tmp_path / "b", resume=True)
+    assert resumed.step_loss == full.step_loss  # bit-identical
+    assert [e["val_loss"] for e in resumed.epochs] == [e["val_loss"] for e in full.epochs]
+    for a, b in zip(m_full.state_dict().values(), m_res.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_deterministic_with_seed_and_learns(tmp_path):
+    a, _ = run(tmp_path / "a", seed=5)
+    b, _ = run(tmp_path / "b", seed=5)
+    c, _ = run(tmp_path / "c", seed=6)
+    assert a.step_loss == b.step_loss
+    assert a.step_loss != c.step_loss
+    assert a.epochs[-1]["train_loss"] < a.epochs[0]["train_loss"]
+    assert "train_mae" in a.epochs[0] and "val_mae" in a.epochs[0]
+
+
+def test_run_folder_files(tmp_path):
+    hist, _ = run(tmp_path / "r", epochs=2)
+    r = tmp_path / "r"
+    for name in ("config.json", CHECKPOINT, BEST, "history.json", "loss.png"):
+        assert (r / name).is_file(), name
+    assert json.loads((r / "config.json").read_text())["train"]["epochs"] == 2
+    best = load_checkpoint(r, BEST)
+    assert best["record"]["val_loss"] == min(e["val_loss"] for e in hist.epochs)
+    assert json.loads((r / "history.json").read_text())["step_loss"] == hist.step_loss
+
+
+def test_run_folder_errors(tmp_path):
+    run(tmp_path / "r", epochs=1)
+    with pytest.raises(InputError, match="already holds"):
+        run(tmp_path / "r", epochs=1)
+    with pytest.raises(InputError, match="other settings"):
+        run(tmp_path / "r", epochs=2, resume=True)
+    with pytest.raises(InputError, match="nothing to resume"):
+        run(tmp_path / "empty", resume=True)
+    cfg = TrainConfig(batch_size=64, amp=False)
+    with pytest.raises(InputError, match="fewer than one batch"):
+        fit(toy_model(0), ToyTask(), Toy(), None, cfg, tmp_path / "s", {}, progress=False)
+    with pytest.raises(InputError):
+        TrainConfig(epochs=0)
+    with pytest.raises(InputError):
+        TrainConfig(lr=-1.0)
