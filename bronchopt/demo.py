@@ -31,7 +31,9 @@ from bronchopt.render.raycast import Raycaster
 
 
 # Methods the demo evaluates, in table order; later capabilities add theirs.
-DEMO_METHODS = ("init",)
+DEMO_METHODS = ("init", "diffrend", "diffrend-best")
+# Pairs in the demo benchmark (spread evenly over the tree), so the demo stays near three minutes.
+DEMO_PAIRS = 150
 
 
 def flythrough_poses(tree: AirwayTree, n_views: int = 8, start_mm: float = 15.0,
@@ -120,7 +122,7 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     print(f"[4/5] rendering a benchmark on the phantom -> {bench}")
     if bench.exists():
         shutil.rmtree(bench)
-    meta = make_dataset([case_dir], bench, mode="benchmark", seed=seed, workers=2)
+    meta = make_dataset([case_dir], bench, mode="benchmark", seed=seed, workers=2, pairs_per_case=DEMO_PAIRS)
     counts = meta["counts"]
     print("      " + ", ".join(f"{counts.get(k, 0)} {k}" for k in ("easy", "medium", "hard")) + " pairs")
 
@@ -136,7 +138,7 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     print(f"Done in {time.perf_counter() - t0:.0f} s. The demo grew a synthetic patient's airway tree, "
           f"turned it into a navigable case, flew a virtual bronchoscope down its main path, rendered a "
           f"benchmark of {sum(counts.get(k, 0) for k in ('easy', 'medium', 'hard'))} perturbed poses on it "
-          f"and scored {', '.join(DEMO_METHODS)} (`init` = no correction: the error to beat).")
+          f"and scored {', '.join(DEMO_METHODS)} (`init` = no correction: the error to beat; `diffrend` = the paper's differentiable-rendering refiner on depth estimated from the frame; `diffrend-best` = our refiner settings).")
     print(f"  contact sheet (RGB | depth | normals per view): {sheet}")
     print(f"  benchmark dataset: {bench}   prepared case: {case_dir}   phantom: {nifti}")
     for method, r in results.items():

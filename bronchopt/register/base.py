@@ -65,6 +65,9 @@ MethodFactory = Callable[[], Method]
 # Built-in methods: name -> "module:factory", imported on first use.
 _BUILTIN: dict[str, str] = {
     "init": "bronchopt.register.init:InitMethod",
+    "diffrend": "bronchopt.register.diffrend:diffrend",
+    "diffrend-best": "bronchopt.register.diffrend:diffrend_best",
+    "diffrend-oracle": "bronchopt.register.diffrend:diffrend_oracle",
 }
 _REGISTERED: dict[str, MethodFactory] = {}
 

@@ -33,7 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from pytorch_msssim import ms_ssim
 
 _MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 
@@ -42,9 +41,9 @@ _MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 class SDFLossConfig:
     """Weights and shape of `L_sdf` (paper: w_in = w_near = w_out = 1; tau and gamma unpublished)."""
 
-    tau: float = 1.0
+    tau: float = 0.5
     """safety margin near the wall, mm: the barrier is active for `-tau < s < 0`."""
-    gamma: float = 2.0
+    gamma: float = 4.0
     """sharpness of the soft wall penalty, 1/mm."""
     eps: float = 0.01
     """floor of `s_neg` in mm; the barrier's largest value is `-log(eps / tau)`."""
@@ -60,6 +59,26 @@ def sdf_loss(s: torch.Tensor, cfg: SDFLossConfig = SDFLossConfig()) -> torch.Ten
     barrier = (-torch.log(s_neg / cfg.tau)).clamp_min(0.0)
     out = torch.relu(s) ** 2
     return cfg.w_in * soft + cfg.w_near * barrier + cfg.w_out * out
+
+
+def sdf_loss_derivatives(s: torch.Tensor, cfg: SDFLossConfig = SDFLossConfig()
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`(L_sdf, dL/ds, d2L/ds2)` elementwise, in closed form (for the Gauss-Newton model of the refiner).
+
+    With `u = gamma (s + tau)`, `p = softplus(u)`, `q = sigmoid(u)`:
+    `d/ds p^2 = 2 gamma p q`, `d2/ds2 p^2 = 2 gamma^2 (q^2 + p q (1 - q))`; the barrier
+    `-log(-s / tau)` on `-tau < s < -eps` has `1 / -s` and `1 / s^2`; `relu(s)^2` has `2 relu(s)` and
+    `2 [s > 0]`. At the kinks (`s = -tau`, `-eps`, `0`) the one-sided value from inside is used.
+    """
+    u = cfg.gamma * (s + cfg.tau)
+    p = torch.nn.functional.softplus(u)
+    q = torch.sigmoid(u)
+    active = (s > -cfg.tau) & (s < -cfg.eps)
+    inv = torch.where(active, 1.0 / torch.where(active, -s, torch.ones_like(s)), torch.zeros_like(s))
+    d1 = cfg.w_in * 2 * cfg.gamma * p * q + cfg.w_near * inv + cfg.w_out * 2 * torch.relu(s)
+    d2 = (cfg.w_in * 2 * cfg.gamma**2 * (q * q + p * q * (1 - q)) + cfg.w_near * inv * inv
+          + cfg.w_out * 2 * (s > 0).to(s.dtype))
+    return sdf_loss(s, cfg), d1, d2
 
 
 def log_depth(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -101,24 +120,57 @@ def depth_to_unit(x: torch.Tensor, valid: torch.Tensor, sigma: float = 1.0) -> t
 
 
 def ms_ssim_settings(side: int, win_size: int = 7) -> tuple[int, list[float]]:
-    """Window and level weights that MS-SSIM can use on images whose smaller side is `side` px.
+    """Window and level weights of MS-SSIM for images whose smaller side is `side` px.
 
-    `pytorch_msssim` needs `side > (win - 1) * 2^(levels - 1)`; this keeps the window (shrinking it only
-    below two levels) and drops the coarsest levels that do not fit, renormalising the default weights.
+    Each level halves the image and the Gaussian window is applied without padding, so the coarsest
+    level needs `side / 2^(levels - 1) > win - 1` (pytorch-msssim's rule for its 5 levels). This keeps
+    up to Wang et al.'s 5 levels with their weights, drops the coarsest ones that do not fit (weights
+    renormalised to sum 1; all 5 keep the published weights), and narrows the window only when fewer than 2 levels would remain.
     """
-    win = win_size
-    while True:
-        levels = 5
-        while levels > 1 and side <= (win - 1) * 2 ** (levels - 1):
-            levels -= 1
-        if side > (win - 1) * 2 ** (levels - 1) or win <= 3:
-            break
-        win -= 2
-    if side <= (win - 1):
-        raise ValueError(f"image side {side} px is too small for MS-SSIM")
-    w = _MS_SSIM_WEIGHTS[:levels]
-    total = sum(w)
-    return win, [v / total for v in w]
+    for win in range(win_size, 2, -2):
+        levels = max((L for L in range(1, 6) if side > (win - 1) * 2 ** (L - 1)), default=0)
+        if levels >= 2 or (win <= 3 and levels >= 1):
+            w = _MS_SSIM_WEIGHTS[:levels]
+            return win, list(w) if levels == 5 else [v / sum(w) for v in w]
+    raise ValueError(f"image side {side} px is too small for MS-SSIM")
+
+
+def ms_ssim_value(x: torch.Tensor, y: torch.Tensor, win_size: int = 7, weights: list[float] | None = None,
+                  data_range: float = 1.0, sigma: float = 1.5) -> torch.Tensor:
+    """MS-SSIM (Wang et al. 2003) of `x, y (B, 1, H, W)` per batch item, `(B,)`.
+
+    The same computation as `pytorch_msssim.ms_ssim` (Gaussian window without padding, K = (0.01,
+    0.03), 2x2 average pooling between levels, the contrast-structure term at every level but the
+    last, which uses the full SSIM), but with any number of levels, so that it runs at 32-64 px, and
+    with the per-level terms floored at a tiny positive value instead of at 0, so that their fractional
+    powers keep a finite gradient when a view shares no structure with the target.
+    """
+    if weights is None:
+        win_size, weights = ms_ssim_settings(min(x.shape[-2:]), win_size)
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    coords = torch.arange(win_size, dtype=x.dtype, device=x.device) - win_size // 2
+    g = torch.exp(-(coords**2) / (2 * sigma**2))
+    g = (g / g.sum()).repeat(5, 1, 1, 1)  # (5, 1, 1, win): five maps filtered in one grouped conv
+    floor = torch.finfo(x.dtype).eps
+    terms = []
+    for level in range(len(weights)):
+        maps = torch.cat([x, y, x * x, y * y, x * y], dim=1)
+        f = torch.nn.functional.conv2d(maps, g, groups=5)
+        f = torch.nn.functional.conv2d(f, g.transpose(-1, -2), groups=5)
+        mu_x, mu_y, xx, yy, xy = f.unbind(1)
+        var_x, var_y, cov = xx - mu_x**2, yy - mu_y**2, xy - mu_x * mu_y
+        cs = (2 * cov + c2) / (var_x + var_y + c2)
+        if level < len(weights) - 1:
+            terms.append(cs.flatten(1).mean(-1))
+            pad = [s % 2 for s in x.shape[-2:]]
+            x = torch.nn.functional.avg_pool2d(x, 2, padding=pad)
+            y = torch.nn.functional.avg_pool2d(y, 2, padding=pad)
+        else:
+            lum = (2 * mu_x * mu_y + c1) / (mu_x**2 + mu_y**2 + c1)
+            terms.append((lum * cs).flatten(1).mean(-1))
+    t = torch.stack(terms).clamp_min(floor)
+    w = torch.tensor(weights, dtype=x.dtype, device=x.device)[:, None]
+    return torch.prod(t**w, dim=0)
 
 
 def msssim_render_loss(
@@ -136,9 +188,7 @@ def msssim_render_loss(
     x, xt, common = normalized_log_depths(depth, valid, target, target_valid)
     u = depth_to_unit(x, valid, sigma)
     ut = depth_to_unit(xt, target_valid.expand_as(valid), sigma)
-    win, weights = ms_ssim_settings(min(depth.shape[-2:]))
-    value = ms_ssim(u, ut, data_range=1.0, size_average=False, win_size=win, weights=weights)
-    return 1.0 - value
+    return 1.0 - ms_ssim_value(u, ut)
 
 
 def huber(r: torch.Tensor, delta: float) -> torch.Tensor:

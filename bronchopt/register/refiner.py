@@ -1,0 +1,470 @@
+"""DiffRend refiner: correct a camera pose by aligning the depth rendered from the CT mesh with the
+frame's depth (paper Sec. 2.4), under the SDF constraint that keeps the camera inside the lumen.
+
+The pose is refined by a right-multiplied increment, `T = T_0 exp(xi)`, `xi = [v, omega]` (mm, rad;
+DESIGN §3), minimising
+
+    L(T) = lambda_r * L_render(d(T), d_e) + lambda_s * L_sdf(s(T))            (`losses.py`)
+
+with `d(T)` from `DepthRenderer` (exact gradients and per-pixel Jacobians w.r.t. the pose) and `s(T)`
+the trilinear SDF at the camera centre. Two optimisers:
+
+- `adam` — the paper's first-order steps: autograd through the renderer and the loss (either render
+  term). The paper setting is `RefinerConfig.paper()`: MS-SSIM, 3 outer iterations x 3 steps.
+- `lm` — Levenberg-Marquardt on the robust scale-invariant log-depth residual, with the analytic depth
+  Jacobian (`d log d / d xi = J / d`, its mean over the common pixels removed, Huber IRLS weights) and a
+  Gauss-Newton model of the SDF term. A step is kept only if it lowers L; otherwise the damping grows.
+
+Both run coarse-to-fine over image sizes (`sizes`, `steps` per size) and optionally from several starts
+(the initial pose and rotations of it about the camera's x and y axes, `start_angles_rad`), all
+hypotheses batched through one Embree call per step. The loop, for `outer` rounds:
+
+    for k in range(outer):                 # the optimiser state restarts each round, as when the
+        for level in sizes:                # refiner is called again in the paper's nested loop
+            for j in range(steps[level]):  # T <- T exp(xi_j) for every hypothesis
+                ...
+
+Every iterate is recorded (the trajectory: the starts, then each hypothesis's pose after every kept
+step; LM trial steps that were rejected are not iterates). At the end every recorded pose is scored
+at the finest size and the lowest-loss one is returned, so the result is never worse, by the refiner's
+own final-size loss, than any pose it visited — the initial pose included. Non-finite losses count as
++inf and a non-finite step is never taken, so the result is always a finite pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
+from bronchopt.geometry.camera import Camera
+from bronchopt.geometry.se3 import se3_exp
+from bronchopt.register.losses import (
+    SDFLossConfig,
+    logdepth_render_loss,
+    logdepth_residual,
+    msssim_render_loss,
+    sdf_loss,
+    sdf_loss_derivatives,
+)
+from bronchopt.render.diff import DepthRenderer
+
+
+# An LM hypothesis stops when its step is below this (mm and rad) or its damping reaches the maximum.
+_CONVERGED = 1e-4
+_MAX_DAMPING = 1e4
+
+
+@dataclass(frozen=True)
+class RefinerConfig:
+    """Settings of the DiffRend refiner; `RefinerConfig.paper()` is the paper's.
+
+    The defaults were chosen on procedural phantom benchmarks only (seeds 200-205, the depth network's
+    estimate and the true depth; `benchmarks/bench_refiner.py` (b)): Levenberg-Marquardt on the
+    log-depth residual beats the paper's Adam + MS-SSIM steps as a stand-alone refiner by a wide
+    margin; 9 starts (the initial pose and +-0.25, +-0.5 rad about the camera x and y axes) cut the
+    wrong-basin failures that dominate at large initial errors; 24 px is enough to find the basin and
+    64 px gives the final precision (roll in a smooth tube is the last thing to settle); lambda_s =
+    0.01 because the log-depth loss is several times smaller than 1 - MS-SSIM (0.1 was slightly
+    worse). tau and gamma (unpublished) are set so that the SDF term is negligible 1 mm from the wall:
+    with tau = 1 mm it outweighed the depth term on the centerline of thin airways."""
+
+    optimizer: Literal["lm", "adam"] = "lm"
+    """`lm`: Levenberg-Marquardt on the log-depth residual; `adam`: first-order steps (paper)."""
+    render_loss: Literal["logdepth", "msssim"] = "logdepth"
+    """`msssim`: `1 - MS-SSIM(norm(d), norm(d_e))` (paper); `logdepth`: robust scale-invariant
+    log-depth loss. `lm` needs `logdepth` (it works on residuals)."""
+    sizes: tuple[int, ...] = (24, 24, 64)
+    """image width (px) of each coarse-to-fine level; the height keeps the camera's aspect ratio. A
+    size may repeat: the default's first 24 px level runs every start, the second only the best one."""
+    steps: tuple[int, ...] = (3, 7, 4)
+    """optimiser steps at each level (per outer round); the paper's j."""
+    outer: int = 1
+    """rounds of the whole schedule, each restarting the optimiser from the last poses; the paper's k."""
+    lambda_r: float = 1.0
+    """weight of the render term (paper: 1)."""
+    lambda_s: float = 0.01
+    """weight of the SDF term (paper: 0.1, with MS-SSIM; the log-depth loss is smaller in scale)."""
+    sdf: SDFLossConfig = field(default_factory=SDFLossConfig)
+    """shape and weights of L_sdf (paper: w = 1)."""
+    msssim_sigma: float = 1.0
+    """log-depth scale of the sigmoid that maps depth to [0, 1] for MS-SSIM (`losses.depth_to_unit`)."""
+    huber_delta: float = 0.2
+    """Huber threshold of the log-depth residual (log units: 0.2 ~ 20 % depth error)."""
+    miss_residual: float = 1.0
+    """residual charged to a pixel where only one of the two maps has a surface."""
+    lr_trans_mm: float = 0.5
+    """Adam learning rate of the translation part (mm per step, roughly)."""
+    lr_rot_rad: float = 0.04
+    """Adam learning rate of the rotation part (rad per step, roughly)."""
+    lm_damping: float = 1e-2
+    """initial Levenberg-Marquardt damping (relative to the diagonal of the Gauss-Newton matrix)."""
+    max_step_mm: float = 2.0
+    """largest translation of one step (mm); longer steps are shortened, rotation with them."""
+    max_step_rad: float = 0.15
+    """largest rotation of one step (rad)."""
+    start_angles_rad: tuple[float, ...] = (0.25, 0.5)
+    """extra starts: the initial pose turned by +-a about the camera x and y axes for each a
+    (4 starts per angle), besides the initial pose itself."""
+    keep_starts: int = 1
+    """hypotheses carried past the first level, best first (0: all)."""
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in ("lm", "adam"):
+            raise ValueError(f"optimizer must be 'lm' or 'adam', got {self.optimizer!r}")
+        if self.render_loss not in ("logdepth", "msssim"):
+            raise ValueError(f"render_loss must be 'logdepth' or 'msssim', got {self.render_loss!r}")
+        if self.optimizer == "lm" and self.render_loss != "logdepth":
+            raise ValueError("the lm optimizer needs render_loss='logdepth' (it works on residuals)")
+        if not self.sizes or len(self.sizes) != len(self.steps):
+            raise ValueError("sizes and steps must be non-empty and of equal length")
+        if min(self.sizes) < 8 or min(self.steps) < 0 or self.outer < 1:
+            raise ValueError("sizes must be >= 8 px, steps >= 0 and outer >= 1")
+
+    @classmethod
+    def paper(cls, **overrides) -> "RefinerConfig":
+        """The paper's refiner: Adam on `1 - MS-SSIM` + 0.1 L_sdf, k = 3 outer rounds of j = 3 steps, one
+        start, at 128 px (the paper used 224 px on a GPU; above 96 px MS-SSIM keeps its 5 levels with a
+        7 px window). The paper gives no learning rate; `lr_trans_mm`, `lr_rot_rad` were picked on the
+        phantom benchmarks."""
+        base = dict(optimizer="adam", render_loss="msssim", sizes=(128,), steps=(3,), outer=3, lambda_s=0.1,
+                    start_angles_rad=(), keep_starts=0)
+        return cls(**{**base, **overrides})
+
+    def with_(self, **changes) -> "RefinerConfig":
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """What `Refiner.refine` returns.
+
+    Attributes:
+        pose: (4, 4) float64 refined T_world_cam, the lowest-loss pose of the trajectory.
+        trajectory: (N, 4, 4) float64 every pose visited, the initial pose first and `pose` last (it is
+            repeated at the end when it was visited earlier).
+        losses: (N,) float64 the refiner's loss of each trajectory pose at the finest size (inf where
+            not finite).
+        timings: stage -> seconds: `cast_s` (Embree), `optimise_s` (torch steps, cast excluded),
+            `select_s` (scoring the trajectory at the finest size, cast included).
+    """
+
+    pose: np.ndarray
+    trajectory: np.ndarray
+    losses: np.ndarray
+    timings: dict[str, float]
+
+
+@dataclass(frozen=True)
+class _Level:
+    camera: Camera
+    target: torch.Tensor  # (1, h, w) float32, 0 where unknown
+    target_valid: torch.Tensor  # (1, h, w) bool
+
+
+@dataclass
+class _Eval:
+    cost: torch.Tensor  # (B,) float64, inf where not finite
+    grad: torch.Tensor | None = None  # (B, 6) float64
+    hess: torch.Tensor | None = None  # (B, 6, 6) float64
+
+
+class Refiner:
+    """The DiffRend refiner for one case.
+
+    Args:
+        renderer: differentiable depth of the case's mesh (build once per case).
+        sdf: the case's SDF grid (negative inside the lumen).
+        config: settings; see `RefinerConfig`.
+    """
+
+    def __init__(self, renderer: DepthRenderer, sdf: SDFGrid, config: RefinerConfig = RefinerConfig()) -> None:
+        self.renderer = renderer
+        self.config = config
+        self._sdf, self._world_to_index = sdf.torch(dtype=torch.float64)
+        self._sdf_step = 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min())
+        self._cast_s = 0.0
+
+    # ----------------------------------------------------------------------------------------------
+    def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
+               camera: Camera) -> RefineResult:
+        """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
+
+        `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
+        depth); 0 or non-finite values mark unknown pixels.
+        """
+        cfg = self.config
+        t_start = time.perf_counter()
+        self._cast_s = 0.0
+        T0 = _as_pose(T_init)
+        levels = [self._level(target_depth, camera, size) for size in cfg.sizes]
+        final = levels[-1]
+
+        T = _starts(T0, cfg.start_angles_rad)  # hypotheses (B, 4, 4)
+        visited = _Visited()
+        for k in range(cfg.outer):
+            for li, (level, n_steps) in enumerate(zip(levels, cfg.steps)):
+                first = k == 0 and li == 0  # only the first level records its starting poses
+                step = self._lm if cfg.optimizer == "lm" else self._adam
+                T, cost = step(T, level, n_steps, visited, final=level.camera == final.camera, first=first)
+                if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
+                    T = T[torch.argsort(cost)[: cfg.keep_starts]]
+        t_opt = time.perf_counter()
+        cast_opt = self._cast_s
+
+        poses, losses = visited.poses(), visited.losses()
+        unknown = torch.isnan(losses)
+        if unknown.any():
+            losses[unknown] = self._evaluate(poses[unknown], final).cost
+        best = int(torch.argmin(losses))  # the first minimum: the initial pose wins ties
+        traj, loss_np = poses.numpy(), losses.numpy()
+        if best != len(traj) - 1:
+            traj = np.concatenate([traj, traj[best:best + 1]])
+            loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        t_end = time.perf_counter()
+        timings = {"cast_s": self._cast_s, "optimise_s": (t_opt - t_start) - cast_opt,
+                   "select_s": t_end - t_opt}
+        return RefineResult(pose=traj[-1].copy(), trajectory=traj, losses=loss_np, timings=timings)
+
+    def loss(self, T_world_cam: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
+             camera: Camera, size: int | None = None) -> np.ndarray:
+        """The refiner's loss `(B,)` of poses `(B, 4, 4)` or `(4, 4)` at `size` px (default: the finest
+        level), the quantity `refine` minimises and selects its result by."""
+        T = _as_pose(T_world_cam)
+        T = T[None] if T.ndim == 2 else T
+        level = self._level(target_depth, camera, self.config.sizes[-1] if size is None else size)
+        return self._evaluate(T, level).cost.numpy()
+
+    # ----------------------------------------------------------------------------------------------
+    def _level(self, target_depth, camera: Camera, size: int) -> _Level:
+        d = torch.as_tensor(np.asarray(target_depth) if not isinstance(target_depth, torch.Tensor)
+                            else target_depth).to(torch.float32)
+        if d.shape != (camera.height, camera.width):
+            raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
+        valid = torch.isfinite(d) & (d > 0)
+        d = torch.where(valid, d, torch.zeros_like(d))
+        h = max(1, int(round(size * camera.height / camera.width)))
+        cam = camera.resized(size, h)
+        if (h, size) == tuple(d.shape):
+            return _Level(cam, d[None], valid[None])
+        # Bilinear at the coarse pixels' centres (the `Camera.resized` mapping is align_corners=False),
+        # i.e. point samples like the rendered depth, so that the true depth matches the render at the
+        # true pose; a coarse pixel is known only where its four neighbours are.
+        m = valid.to(torch.float32)[None, None]
+        num = torch.nn.functional.interpolate(d[None, None], size=(h, size), mode="bilinear", align_corners=False)
+        den = torch.nn.functional.interpolate(m, size=(h, size), mode="bilinear", align_corners=False)
+        known = den > 0.999
+        out = torch.where(known, num / den.clamp_min(1e-6), torch.zeros_like(num))
+        return _Level(cam, out[:, 0], known[:, 0])
+
+    def _cast(self, T: torch.Tensor, camera: Camera) -> torch.Tensor:
+        """Hit triangle ids `(B, H, W)` at poses `T (B, 4, 4)`: only the ids, which is all the
+        re-intersection needs (cheaper than `Raycaster.cast`, which also gathers normals)."""
+        t0 = time.perf_counter()
+        B, H, W = T.shape[0], camera.height, camera.width
+        Tn = T.detach().to(torch.float32).numpy()
+        rays = self.renderer.rays(camera, torch.float32, torch.device("cpu"))[0].numpy()  # (HW, 3)
+        dirs = np.matmul(rays[None], Tn[:, :3, :3].transpose(0, 2, 1)).reshape(-1, 3)
+        origins = np.repeat(Tn[:, :3, 3], H * W, axis=0)
+        _, tri = self.renderer.raycaster.intersect(origins, dirs)
+        self._cast_s += time.perf_counter() - t0
+        return torch.from_numpy(tri.reshape(B, H, W))
+
+    def _render_cost(self, depth, valid, level: _Level) -> torch.Tensor:
+        cfg = self.config
+        if cfg.render_loss == "msssim":
+            return msssim_render_loss(depth, valid, level.target, level.target_valid, sigma=cfg.msssim_sigma)
+        return logdepth_render_loss(depth, valid, level.target, level.target_valid,
+                                    delta=cfg.huber_delta, miss=cfg.miss_residual)
+
+    def _sdf_value(self, T: torch.Tensor) -> torch.Tensor:
+        return sample_sdf(T[:, :3, 3], self._sdf, self._world_to_index)
+
+    def _sdf_gradient(self, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SDF `(B,)` at the camera centres and its world gradient `(B, 3)` (central differences over a
+        tenth of a voxel, exact inside a trilinear cell), in one sampling call."""
+        h = self._sdf_step
+        offsets = torch.cat([torch.zeros(1, 3, dtype=T.dtype), h * torch.eye(3, dtype=T.dtype),
+                             -h * torch.eye(3, dtype=T.dtype)])
+        s = sample_sdf(T[:, None, :3, 3] + offsets, self._sdf, self._world_to_index)
+        return s[:, 0], (s[:, 1:4] - s[:, 4:7]) / (2 * h)
+
+    def _evaluate(self, T: torch.Tensor, level: _Level, with_model: bool = False) -> _Eval:
+        """Loss of poses `T (B, 4, 4)` float64 at one level; with the LM model (gradient and Gauss-Newton
+        matrix w.r.t. a right increment) if asked."""
+        cfg = self.config
+        tri = self._cast(T, level.camera)
+        with torch.no_grad():
+            dr = self.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
+            render = self._render_cost(dr.depth, dr.valid, level).to(torch.float64)
+            if with_model:
+                s, grad_s = self._sdf_gradient(T)
+            else:
+                s = self._sdf_value(T)
+            f, f1, f2 = sdf_loss_derivatives(s, cfg.sdf)
+            cost = cfg.lambda_r * render + cfg.lambda_s * f
+            cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
+            if not with_model:
+                return _Eval(cost)
+            grad, hess = self._render_model(dr, level)
+            # SDF term: the centre moves by R v to first order (omega does not move it), so
+            # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
+            a = (T[:, :3, :3].transpose(1, 2) @ grad_s[..., None]).squeeze(-1)
+            grad[:, :3] += cfg.lambda_s * f1[:, None] * a
+            hess[:, :3, :3] += cfg.lambda_s * f2.clamp_min(0.0)[:, None, None] * (a[:, :, None] * a[:, None, :])
+        return _Eval(cost, grad, hess)
+
+    def _render_model(self, dr, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
+        with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
+        cfg = self.config
+        B = dr.depth.shape[0]
+        r, common, union = logdepth_residual(dr.depth, dr.valid, level.target, level.target_valid)
+        cm = common.to(r.dtype)
+        J = dr.jacobian / torch.where(common, dr.depth, torch.ones_like(dr.depth))[..., None]
+        J = (J - (_masked_mean_vec(J, cm))[:, None, None]) * cm[..., None]
+        a = r.abs()
+        w = torch.where(a <= cfg.huber_delta, torch.ones_like(a), cfg.huber_delta / a.clamp_min(1e-12)) * cm
+        n_union = union.to(r.dtype).sum((1, 2)).clamp_min(1.0)
+        Jf = J.reshape(B, -1, 6)
+        wf = (w / n_union[:, None, None]).reshape(B, -1, 1)
+        grad = cfg.lambda_r * (Jf * (wf * r.reshape(B, -1, 1))).sum(1)
+        hess = cfg.lambda_r * (Jf * wf).transpose(1, 2) @ Jf
+        return grad.to(torch.float64), hess.to(torch.float64)
+
+    # ----------------------------------------------------------------------------------------------
+    def _lm(self, T: torch.Tensor, level: _Level, n_steps: int, visited: "_Visited", final: bool, first: bool
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`n_steps` Levenberg-Marquardt trials for every hypothesis in `T (B, 4, 4)`; a trial is kept
+        if it lowers the loss (the damping falls by 3), else the damping grows by 4. A hypothesis stops
+        once its step is below `_CONVERGED` (mm and rad) or its damping reaches `_MAX_DAMPING`; the
+        rest go on batched. Returns the poses and their losses at this level."""
+        cfg = self.config
+        T = T.clone()
+        ev = self._evaluate(T, level, with_model=True)
+        if first:
+            visited.add(T, ev.cost, final)
+        lam = torch.full((T.shape[0],), cfg.lm_damping, dtype=torch.float64)
+        active = torch.ones(T.shape[0], dtype=torch.bool)
+        for _ in range(n_steps):
+            idx = torch.nonzero(active).squeeze(1)
+            if len(idx) == 0:
+                break
+            xi = _lm_step(ev.grad[idx], ev.hess[idx], lam[idx], cfg.max_step_mm, cfg.max_step_rad)
+            T_try = T[idx] @ se3_exp(xi)
+            ok = torch.isfinite(T_try).flatten(1).all(1)
+            T_try = torch.where(ok[:, None, None], T_try, T[idx])
+            ev_try = self._evaluate(T_try, level, with_model=True)
+            better = ok & (ev_try.cost < ev.cost[idx])
+            if better.any():
+                visited.add(T_try[better], ev_try.cost[better], final)
+                kept = idx[better]
+                T[kept] = T_try[better]
+                ev.cost[kept], ev.grad[kept], ev.hess[kept] = (
+                    ev_try.cost[better], ev_try.grad[better], ev_try.hess[better])
+            lam[idx] = torch.where(better, (lam[idx] / 3.0).clamp_min(1e-6), lam[idx] * 4.0)
+            tiny = (xi[:, :3].norm(dim=1) < _CONVERGED) & (xi[:, 3:].norm(dim=1) < _CONVERGED)
+            active[idx] = ~tiny & (lam[idx] < _MAX_DAMPING)
+        return T, ev.cost
+
+    def _adam(self, T: torch.Tensor, level: _Level, n_steps: int, visited: "_Visited", final: bool, first: bool
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`n_steps` Adam steps on `xi` for every hypothesis, `T exp(xi)`, from a fresh optimiser state;
+        a hypothesis whose loss or gradient is not finite gets no gradient. Returns the last poses and
+        their losses at this level."""
+        cfg = self.config
+        B = T.shape[0]
+        v = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
+        w = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
+        opt = torch.optim.Adam([{"params": [v], "lr": cfg.lr_trans_mm}, {"params": [w], "lr": cfg.lr_rot_rad}])
+        T_cur = T
+        for j in range(n_steps + 1):
+            with torch.enable_grad():
+                T_cur = T @ se3_exp(torch.cat([v, w], dim=-1))
+                cost = self._differentiable_cost(T_cur, level)
+            finite = torch.isfinite(cost)
+            cost_seen = torch.where(finite, cost.detach(), torch.full_like(cost, np.inf))
+            if j > 0 or first:
+                visited.add(T_cur.detach(), cost_seen, final)
+            if j == n_steps:
+                break
+            opt.zero_grad()
+            with torch.enable_grad():
+                torch.where(finite, cost, torch.zeros_like(cost)).sum().backward()
+            for p in (v, w):
+                bad = ~torch.isfinite(p.grad).all(1) | ~finite
+                p.grad[bad] = 0.0
+            v_prev, w_prev = v.detach().clone(), w.detach().clone()
+            opt.step()
+            with torch.no_grad():
+                bad = ~(torch.isfinite(v).all(1) & torch.isfinite(w).all(1))
+                v[bad], w[bad] = v_prev[bad], w_prev[bad]
+        return T_cur.detach(), cost_seen
+
+    def _differentiable_cost(self, T: torch.Tensor, level: _Level) -> torch.Tensor:
+        cfg = self.config
+        tri = self._cast(T, level.camera)
+        dr = self.renderer.reintersect(T.to(torch.float32), level.camera, tri)
+        render = self._render_cost(dr.depth, dr.valid, level).to(torch.float64)
+        return cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
+
+
+class _Visited:
+    """Every iterate in visiting order, with its loss at the finest level where already known."""
+
+    def __init__(self) -> None:
+        self._poses: list[torch.Tensor] = []
+        self._losses: list[float] = []
+
+    def add(self, poses: torch.Tensor, costs: torch.Tensor, final: bool) -> None:
+        """Record poses `(N, 4, 4)` with their losses (kept only if they are finest-level losses)."""
+        self._poses.extend(p.clone() for p in poses)
+        self._losses.extend(costs.tolist() if final else [float("nan")] * len(poses))
+
+    def poses(self) -> torch.Tensor:
+        return torch.stack(self._poses)
+
+    def losses(self) -> torch.Tensor:
+        """(N,) float64, NaN where still to be scored at the finest level."""
+        return torch.tensor(self._losses, dtype=torch.float64)
+
+
+def _masked_mean_vec(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of `x (B, H, W, C)` over `mask (B, H, W)` float, `(B, C)`."""
+    return (x * mask[..., None]).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1.0)[:, None]
+
+
+def _lm_step(grad: torch.Tensor, hess: torch.Tensor, lam: torch.Tensor, max_mm: float, max_rad: float
+             ) -> torch.Tensor:
+    """Damped Gauss-Newton step `(B, 6)`: `(H + lam diag(H)) xi = -g`, shortened to the step limits."""
+    diag = torch.diagonal(hess, dim1=1, dim2=2)
+    floor = 1e-9 * diag.amax(1, keepdim=True).clamp_min(1e-12)
+    A = hess + torch.diag_embed(lam[:, None] * diag.clamp_min(0.0) + floor)
+    xi = -torch.linalg.solve(A, grad[..., None]).squeeze(-1)
+    xi = torch.where(torch.isfinite(xi), xi, torch.zeros_like(xi))
+    scale = torch.minimum(max_mm / xi[:, :3].norm(dim=1).clamp_min(1e-12),
+                          max_rad / xi[:, 3:].norm(dim=1).clamp_min(1e-12)).clamp_max(1.0)
+    return xi * scale[:, None]
+
+
+def _starts(T0: torch.Tensor, angles: tuple[float, ...]) -> torch.Tensor:
+    """`(1 + 4 len(angles), 4, 4)`: T0, then T0 exp(+-a e_x) and T0 exp(+-a e_y) (camera axes) per angle."""
+    xis = [torch.zeros(6, dtype=T0.dtype)]
+    for a in angles:
+        for axis in (3, 4):
+            for sign in (1.0, -1.0):
+                xi = torch.zeros(6, dtype=T0.dtype)
+                xi[axis] = sign * a
+                xis.append(xi)
+    return T0[None] @ se3_exp(torch.stack(xis))
+
+
+def _as_pose(T: np.ndarray | torch.Tensor) -> torch.Tensor:
+    T = torch.as_tensor(np.array(T, dtype=np.float64) if not isinstance(T, torch.Tensor) else T).detach().to(torch.float64)
+    if T.shape[-2:] != (4, 4) or not torch.isfinite(T).all():
+        raise ValueError("T_init must be a finite (4, 4) pose")
+    return T.clone()

@@ -1,0 +1,129 @@
+"""The DiffRend refiner on a small phantom: convergence with the true depth, scale invariance, the
+best-visited guarantee, finiteness from hopeless starts, the paper preset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.geometry.se3 import se3_exp
+from bronchopt.register.refiner import Refiner, RefinerConfig
+from tests.register.conftest import centerline_poses, true_depth
+
+
+def _perturb(T: np.ndarray, trans_mm: float, rot_rad: float, rng) -> np.ndarray:
+    v, w = rng.normal(size=3), rng.normal(size=3)
+    xi = np.r_[trans_mm * v / np.linalg.norm(v), rot_rad * w / np.linalg.norm(w)]
+    return T @ se3_exp(torch.tensor(xi)).numpy()
+
+
+def _proper(T: np.ndarray) -> bool:
+    R = T[:3, :3]
+    return bool(np.isfinite(T).all() and np.abs(R.T @ R - np.eye(3)).max() < 1e-6 and abs(np.linalg.det(R) - 1) < 1e-6)
+
+
+@pytest.fixture(scope="module")
+def refiner(small_case, renderer):
+    return Refiner(renderer, small_case.sdf, RefinerConfig())
+
+
+def test_converges_from_2mm_5deg_with_the_true_depth(small_case, renderer, refiner, camera):
+    rng = np.random.default_rng(1)
+    for T_gt in centerline_poses(small_case, n=4):
+        d = true_depth(renderer, T_gt, camera)
+        T0 = _perturb(T_gt, 2.0, np.deg2rad(5.0), rng)
+        res = refiner.refine(T0, d, camera)
+        assert translation_error_mm(res.pose, T_gt) < 0.3
+        assert rotation_error_rad(res.pose, T_gt) < 0.01
+        assert res.losses[-1] < 0.2 * res.losses[0]
+        assert set(res.timings) == {"cast_s", "optimise_s", "select_s"}
+
+
+def test_the_scale_of_the_target_depth_does_not_matter(small_case, renderer, refiner, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=3)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T0 = _perturb(T_gt, 2.0, 0.1, np.random.default_rng(2))
+    a = refiner.refine(T0, d, camera)
+    b = refiner.refine(T0, 0.037 * d, camera)
+    np.testing.assert_allclose(a.pose, b.pose, atol=1e-3)
+    np.testing.assert_allclose(a.losses, b.losses, rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("config", [RefinerConfig(), RefinerConfig(start_angles_rad=(0.3,), sizes=(24, 48), steps=(6, 4), keep_starts=0),
+                                    RefinerConfig.paper(sizes=(64,))], ids=["default", "multistart", "paper"])
+def test_result_is_the_lowest_loss_pose_visited(small_case, renderer, camera, config):
+    ref = Refiner(renderer, small_case.sdf, config)
+    rng = np.random.default_rng(4)
+    for T_gt in centerline_poses(small_case, n=2, seed=5):
+        d = true_depth(renderer, T_gt, camera)
+        T0 = _perturb(T_gt, 4.0, 0.4, rng)
+        res = ref.refine(T0, d, camera)
+        assert res.trajectory.shape == (len(res.losses), 4, 4) and len(res.losses) >= 2
+        np.testing.assert_allclose(res.trajectory[0], T0, atol=1e-12)
+        np.testing.assert_array_equal(res.pose, res.trajectory[-1])
+        assert res.losses[-1] == res.losses.min()
+        # Recomputed independently, the refiner's own loss of every pose it visited (the render terms
+        # are float32, and Adam's come from its autograd pass, hence agreement to float32 rounding).
+        recomputed = ref.loss(res.trajectory, d, camera)
+        np.testing.assert_allclose(recomputed, res.losses, rtol=1e-4, atol=1e-6)
+        assert recomputed[-1] <= recomputed.min() + 1e-6
+        assert recomputed[-1] <= ref.loss(T0, d, camera)[0] + 1e-6
+        assert all(_proper(T) for T in res.trajectory)
+
+
+def test_paper_preset_runs_3_rounds_of_3_steps_and_lowers_the_loss(small_case, renderer, camera):
+    cfg = RefinerConfig.paper()
+    assert (cfg.optimizer, cfg.render_loss, cfg.outer, cfg.steps, cfg.lambda_r, cfg.lambda_s) == \
+        ("adam", "msssim", 3, (3,), 1.0, 0.1)
+    ref = Refiner(renderer, small_case.sdf, cfg)
+    T_gt = centerline_poses(small_case, n=1, seed=6)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T0 = _perturb(T_gt, 1.5, 0.08, np.random.default_rng(6))
+    res = ref.refine(T0, d, camera)
+    assert len(res.trajectory) in (10, 11)  # the start, 9 steps, and the best again if it was earlier
+    assert res.losses[-1] < res.losses[0]
+    assert translation_error_mm(res.pose, T_gt) < translation_error_mm(T0, T_gt)
+
+
+@pytest.mark.parametrize("config", [RefinerConfig(start_angles_rad=(0.3,)), RefinerConfig.paper(sizes=(64,))],
+                         ids=["lm", "paper"])
+def test_hopeless_starts_give_finite_poses(small_case, renderer, camera, config):
+    ref = Refiner(renderer, small_case.sdf, config)
+    T_gt = centerline_poses(small_case, n=1, seed=7)[0]
+    d = true_depth(renderer, T_gt, camera)
+    lo, hi = small_case.mesh.bounds
+    # In the tissue beside the airway, looking at the wall from behind.
+    trachea = small_case.tree.by_id()[small_case.tree.root]
+    i = len(trachea.points) // 2
+    side = np.cross(trachea.points[i + 2] - trachea.points[i - 2], [1.0, 0.0, 0.0])
+    T_tissue = T_gt.copy()
+    T_tissue[:3, 3] = trachea.points[i] + 1.6 * trachea.radius[i] * side / np.linalg.norm(side)
+    assert small_case.sdf.sample(T_tissue[:3, 3]) > 0
+    # Far outside the volume, looking away from everything.
+    T_away = np.eye(4)
+    T_away[:3, 3] = hi + 50.0
+    cases = [(T_tissue, d), (T_away, d), (T_gt, np.zeros_like(d)), (T_away, np.full_like(d, np.nan))]
+    for T0, target in cases:
+        res = ref.refine(T0, target, camera)
+        assert _proper(res.pose) and all(_proper(T) for T in res.trajectory)
+        assert np.isfinite(res.losses).all()
+        assert res.losses[-1] <= res.losses.min() + 1e-12
+    # From the tissue, the SDF term moves the camera back towards the lumen.
+    res = ref.refine(T_tissue, d, camera)
+    assert small_case.sdf.sample(res.pose[:3, 3]) < small_case.sdf.sample(T_tissue[:3, 3])
+
+
+def test_bad_configs_and_inputs_are_errors(small_case, renderer, refiner, camera):
+    with pytest.raises(ValueError, match="logdepth"):
+        RefinerConfig(optimizer="lm", render_loss="msssim")
+    with pytest.raises(ValueError):
+        RefinerConfig(sizes=(32, 64), steps=(3,))
+    with pytest.raises(ValueError):
+        RefinerConfig(optimizer="sgd")
+    T = centerline_poses(small_case, n=1)[0]
+    with pytest.raises(ValueError, match="target depth"):
+        refiner.refine(T, np.ones((10, 10)), camera)
+    with pytest.raises(ValueError, match="finite"):
+        refiner.refine(np.full((4, 4), np.nan), np.ones((camera.height, camera.width)), camera)
