@@ -5,16 +5,22 @@
 (a) Refiner time per pair on one core (`torch.set_num_threads(1)`), median over phantom pairs, for the
     paper setting (`RefinerConfig.paper()`) and the default ("best") setting, with the depth network's
     own time beside it. Target: <= 100 ms per pair.
-(b) Settings compared on the procedural phantom benchmark (never on ATM_001), each with the true depth
-    (oracle), the true depth at an unknown scale, and the shipped depth network's estimate: mean
+(b1) Settings compared on the procedural phantom benchmark (never on ATM_001), each with the true
+    depth (oracle), the true depth at an unknown scale, and the shipped depth network's estimate: mean
     errors per level and the share of pairs within 1 mm / 0.05 rad and 2 mm / 0.1 rad. This is the
     evidence the defaults were chosen by.
+(b2) The paper's setting, the default and two variants on "deep" phantoms, whose thin distal airways
+    (10+ generations, median branch radius ~0.5 mm) are closer to a real CT tree than the default
+    phantom's, with balanced levels.
 (c) The acceptance run on ATM_001 (the evaluation case; nothing was tuned on it): `bronchopt evaluate`
     with init, diffrend-oracle, diffrend and diffrend-best, then `bronchopt evaluate --compare`
     into benchmarks/results/refiner_compare.md, and the acceptance check per level.
 
 The phantom benchmark is made with `bronchopt phantom --seed S` (S = 200..203), `bronchopt prepare`
-and `bronchopt make-dataset ... --mode benchmark --seed 7 --pairs 60`; the ATM benchmark with
+and `bronchopt make-dataset ... --mode benchmark --seed 7 --pairs 60`; the deep phantoms with
+`generate_phantom(S, PhantomConfig(generations=10, min_diameter_mm=1.0, trachea_diameter_mm=(13, 16),
+wall_irregularity=0.08))` (S = 206, 207), `prepare_case` and `bronchopt make-dataset ... --mode
+benchmark --seed 17 --balanced --pairs 150`; the ATM benchmark with
 `bronchopt make-dataset out/cases/ATM_001 --out out/refiner/atm_bench --mode benchmark --seed 0`.
 Results go to benchmarks/results/refiner.txt.
 """
@@ -34,6 +40,7 @@ import torch
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import spread_evenly
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.register.losses import SDFLossConfig
 from bronchopt.register.refiner import Refiner, RefinerConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
@@ -61,6 +68,17 @@ def settings() -> dict[str, RefinerConfig]:
     }
 
 
+def deep_settings() -> dict[str, RefinerConfig]:
+    """The settings compared on the deep phantoms: the paper's, the default and two variants."""
+    best = RefinerConfig()
+    return {
+        "paper: adam, 1-MS-SSIM, 3x3 steps, 128 px": RefinerConfig.paper(),
+        "lm, default (diffrend-best)": best,
+        "lm, default with a 0.5 rad trust region": best.with_(max_rotation_rad=0.5),
+        "lm, default with tau = 0.25 mm, gamma = 8/mm": best.with_(sdf=SDFLossConfig(tau=0.25, gamma=8.0)),
+    }
+
+
 class _Phantom:
     """Pairs of a phantom benchmark with their refiners, targets and ground truth."""
 
@@ -73,7 +91,9 @@ class _Phantom:
 
     def renderer(self, case: str) -> DepthRenderer:
         if case not in self.renderers:
-            self.renderers[case] = DepthRenderer(Raycaster.from_mesh(self.ds.cases[case].anatomy().mesh))
+            # Non-robust traversal, as the diffrend methods use (see `register/diffrend.py`).
+            mesh = self.ds.cases[case].anatomy().mesh
+            self.renderers[case] = DepthRenderer(Raycaster.from_mesh(mesh, robust=False))
         return self.renderers[case]
 
     def estimator(self):
@@ -155,12 +175,13 @@ def timing_section(ph: _Phantom, n: int) -> list[str]:
     return lines
 
 
-def settings_section(ph: _Phantom) -> list[str]:
-    lines = [f"(b) settings on the phantom benchmark ({len(ph.pairs)} pairs of {ph.ds.root}): mean translation "
-             "(mm) / rotation (rad) error, init -> refined;", "    acc1: < 1 mm and < 0.05 rad, acc2: < 2 mm and "
-             "< 0.1 rad; in: camera inside the lumen"]
-    for name, cfg in settings().items():
-        for source in ("oracle", "scaled", "estimate"):
+def settings_section(ph: _Phantom, label: str, configs: dict[str, RefinerConfig], sources: tuple[str, ...]
+                     ) -> list[str]:
+    lines = [f"{label} settings on {ph.ds.root} ({len(ph.pairs)} pairs): mean translation (mm) / rotation "
+             "(rad) error, init -> refined;", "    acc1: < 1 mm and < 0.05 rad, acc2: < 2 mm and < 0.1 rad; "
+             "in: camera inside the lumen"]
+    for name, cfg in configs.items():
+        for source in sources:
             t0 = time.perf_counter()
             stats = ph.run(cfg, source)
             lines.append(f"    {name} [{source} depth] ({time.perf_counter() - t0:.0f} s)")
@@ -224,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phantom-bench", type=Path, default=REPO / "out" / "refiner" / "ph_bench")
     parser.add_argument("--pairs", type=int, default=120, help="phantom pairs for (b) (default 120)")
     parser.add_argument("--timing-pairs", type=int, default=40)
+    parser.add_argument("--deep-bench", type=Path, default=REPO / "out" / "refiner" / "ph_deep_bal")
+    parser.add_argument("--deep-pairs", type=int, default=150, help="deep phantom pairs for (b2) (default 150)")
     parser.add_argument("--atm-case", type=Path, default=REPO / "out" / "cases" / "ATM_001")
     parser.add_argument("--atm-bench", type=Path, default=REPO / "out" / "refiner" / "atm_bench")
     parser.add_argument("--results", type=Path, default=REPO / "out" / "refiner" / "results")
@@ -243,7 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     lines += timing_section(ph, args.timing_pairs) + [""]
     print("\n".join(lines), flush=True)
     if not args.skip_settings:
-        lines += settings_section(ph) + [""]
+        lines += settings_section(ph, "(b1)", settings(), ("oracle", "scaled", "estimate")) + [""]
+        if (args.deep_bench / "dataset.json").is_file():
+            deep = _Phantom(args.deep_bench, args.deep_pairs)
+            lines += settings_section(deep, "(b2) deep phantoms,", deep_settings(), ("oracle", "estimate")) + [""]
+        else:
+            lines += [f"(b2) skipped: {args.deep_bench} is not a benchmark dataset", ""]
     if not args.skip_atm:
         lines += atm_section(args.atm_case, args.atm_bench, args.results, args.compare, args.workers)
     write_results("\n".join(lines) + "\n", args.output)

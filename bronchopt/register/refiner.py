@@ -14,6 +14,8 @@ the trilinear SDF at the camera centre. Two optimisers:
 - `lm` — Levenberg-Marquardt on the robust scale-invariant log-depth residual, with the analytic depth
   Jacobian (`d log d / d xi = J / d`, its mean over the common pixels removed, Huber IRLS weights) and a
   Gauss-Newton model of the SDF term. A step is kept only if it lowers L; otherwise the damping grows.
+  An optional trust region (`max_rotation_rad`, `max_translation_mm`) refuses steps that take the
+  pose too far from the initial one.
 
 Both run coarse-to-fine over image sizes (`sizes`, `steps` per size) and optionally from several starts
 (the initial pose and rotations of it about the camera's x and y axes, `start_angles_rad`), all
@@ -42,7 +44,7 @@ import torch
 
 from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.geometry.camera import Camera
-from bronchopt.geometry.se3 import se3_exp
+from bronchopt.geometry.se3 import rotation_angle, se3_exp
 from bronchopt.register.losses import (
     SDFLossConfig,
     logdepth_render_loss,
@@ -107,6 +109,13 @@ class RefinerConfig:
     """largest translation of one step (mm); longer steps are shortened, rotation with them."""
     max_step_rad: float = 0.15
     """largest rotation of one step (rad)."""
+    max_rotation_rad: float = float("inf")
+    """trust region (lm): a step that turns the camera more than this from the initial pose is
+    refused, and starts beyond it are dropped. On the phantoms 0.5 rad lowered the mean rotation
+    error (fewer wrong-basin jumps) but raised the mean translation error; off by default."""
+    max_translation_mm: float = float("inf")
+    """trust region (lm): a step that moves the camera centre more than this from the initial pose is
+    refused (off by default)."""
     start_angles_rad: tuple[float, ...] = (0.25, 0.5)
     """extra starts: the initial pose turned by +-a about the camera x and y axes for each a
     (4 starts per angle), besides the initial pose itself."""
@@ -201,10 +210,11 @@ class Refiner:
         t_start = time.perf_counter()
         self._cast_s = 0.0
         T0 = _as_pose(T_init)
+        self._T_init = T0
         levels = [self._level(target_depth, camera, size) for size in cfg.sizes]
         final = levels[-1]
 
-        T = _starts(T0, cfg.start_angles_rad)  # hypotheses (B, 4, 4)
+        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
         visited = _Visited()
         for k in range(cfg.outer):
             for li, (level, n_steps) in enumerate(zip(levels, cfg.steps)):
@@ -356,7 +366,7 @@ class Refiner:
                 break
             xi = _lm_step(ev.grad[idx], ev.hess[idx], lam[idx], cfg.max_step_mm, cfg.max_step_rad)
             T_try = T[idx] @ se3_exp(xi)
-            ok = torch.isfinite(T_try).flatten(1).all(1)
+            ok = torch.isfinite(T_try).flatten(1).all(1) & self._in_trust_region(T_try)
             T_try = torch.where(ok[:, None, None], T_try, T[idx])
             ev_try = self._evaluate(T_try, level, with_model=True)
             better = ok & (ev_try.cost < ev.cost[idx])
@@ -370,6 +380,16 @@ class Refiner:
             tiny = (xi[:, :3].norm(dim=1) < _CONVERGED) & (xi[:, 3:].norm(dim=1) < _CONVERGED)
             active[idx] = ~tiny & (lam[idx] < _MAX_DAMPING)
         return T, ev.cost
+
+    def _in_trust_region(self, T: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of the initial pose."""
+        cfg = self.config
+        if cfg.max_rotation_rad == float("inf") and cfg.max_translation_mm == float("inf"):
+            return torch.ones(T.shape[0], dtype=torch.bool)
+        T0 = self._T_init
+        angle = rotation_angle(T0[None], T)
+        shift = (T[:, :3, 3] - T0[:3, 3]).norm(dim=-1)
+        return (angle <= cfg.max_rotation_rad) & (shift <= cfg.max_translation_mm)
 
     def _adam(self, T: torch.Tensor, level: _Level, n_steps: int, visited: "_Visited", final: bool, first: bool
               ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -127,3 +127,15 @@ def test_bad_configs_and_inputs_are_errors(small_case, renderer, refiner, camera
         refiner.refine(T, np.ones((10, 10)), camera)
     with pytest.raises(ValueError, match="finite"):
         refiner.refine(np.full((4, 4), np.nan), np.ones((camera.height, camera.width)), camera)
+
+
+def test_trust_region_bounds_every_visited_pose(small_case, renderer, camera):
+    ref = Refiner(renderer, small_case.sdf, RefinerConfig(max_rotation_rad=0.3, max_translation_mm=1.0))
+    T_gt = centerline_poses(small_case, n=1, seed=8)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T0 = _perturb(T_gt, 3.0, 0.4, np.random.default_rng(8))
+    res = ref.refine(T0, d, camera)
+    assert len(res.trajectory) > 1  # the 0.25 rad starts and some steps are inside the region
+    for T in res.trajectory:
+        assert rotation_error_rad(T, T0) <= 0.3 + 1e-9
+        assert translation_error_mm(T, T0) <= 1.0 + 1e-9
