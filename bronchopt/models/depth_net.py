@@ -34,7 +34,7 @@ Another estimator plugs in by being such a callable, e.g. a MiDaS-like network, 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -42,6 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 
 __all__ = [
@@ -97,11 +98,7 @@ class DepthNetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DepthNetConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown DepthNetConfig key(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)

@@ -35,13 +35,14 @@ the name mapping is in `dinov3_keys.py`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.models.dinov3_keys import BIAS_MASK_SUFFIX, dinov3_key_map
 
@@ -115,10 +116,7 @@ class EncoderConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "EncoderConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown EncoderConfig key(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**check_keys(cls, d))
 
 
 ENCODER_PRESETS: dict[str, EncoderConfig] = {

@@ -17,12 +17,13 @@ give 1.1 M parameters in all.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import torch
 from torch import nn
 
+from bronchopt.config import check_keys
 from bronchopt.models.encoder import depth_to_input, rgb_to_input
 from bronchopt.models.pose_net import apply_update
 
@@ -63,10 +64,7 @@ class OffsetNetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "OffsetNetConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown OffsetNetConfig key(s): {sorted(unknown)}")
-        d = dict(d)
+        d = check_keys(cls, d)
         if "widths" in d:
             d["widths"] = tuple(d["widths"])
         return cls(**d)

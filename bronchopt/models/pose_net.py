@@ -34,13 +34,14 @@ of a millimetre and milliradian, and a zero raw head returns the input pose exac
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Literal, Union
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import se3_exp
@@ -117,10 +118,7 @@ class PoseNetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PoseNetConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown PoseNetConfig key(s): {sorted(unknown)}")
-        d = dict(d)
+        d = check_keys(cls, d)
         if isinstance(d.get("warp"), dict):
             d["warp"] = WarpConfig.from_dict(d["warp"])
         return cls(**d)

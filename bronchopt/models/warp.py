@@ -34,11 +34,12 @@ the feature gradient is used there. The geometry runs in at least float32 with a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from bronchopt.config import check_keys
 from bronchopt.geometry.camera import Camera, backproject, project
 from bronchopt.geometry.se3 import inverse, transform_points
 
@@ -68,10 +69,7 @@ class WarpConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "WarpConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown WarpConfig key(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)

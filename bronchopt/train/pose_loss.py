@@ -44,11 +44,12 @@ coarsest level still fits (`side > 16 (win - 1)`): 7 at 128 px, 11 at 224 px, 3 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from pytorch_msssim import ms_ssim
 
+from bronchopt.config import check_keys
 from bronchopt.geometry.se3 import inverse, rotation_angle
 
 __all__ = [
@@ -96,10 +97,7 @@ class PoseLossConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PoseLossConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown PoseLossConfig key(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)
