@@ -64,6 +64,7 @@ def settings() -> dict[str, RefinerConfig]:
         "lm, 5 starts (+-0.31 rad)": best.with_(start_angles_rad=(0.314,)),
         "lm, default with lambda_s = 0.1": best.with_(lambda_s=0.1),
         "lm, default with 48 px last": best.with_(sizes=(24, 24, 48)),
+        "lm, default without the tracker prior": best.with_(prior_rot=0.0),
         "lm, default (diffrend-best)": best,
     }
 
@@ -74,6 +75,8 @@ def deep_settings() -> dict[str, RefinerConfig]:
     return {
         "paper: adam, 1-MS-SSIM, 3x3 steps, 128 px": RefinerConfig.paper(),
         "lm, default (diffrend-best)": best,
+        "lm, default without the tracker prior": best.with_(prior_rot=0.0),
+        "lm, default with the prior at every level": best.with_(prior_levels="all"),
         "lm, default with a 0.5 rad trust region": best.with_(max_rotation_rad=0.5),
         "lm, default with tau = 0.25 mm, gamma = 8/mm": best.with_(sdf=SDFLossConfig(tau=0.25, gamma=8.0)),
     }

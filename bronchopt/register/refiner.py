@@ -44,7 +44,7 @@ import torch
 
 from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.geometry.camera import Camera
-from bronchopt.geometry.se3 import rotation_angle, se3_exp
+from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
 from bronchopt.register.losses import (
     SDFLossConfig,
     logdepth_render_loss,
@@ -73,7 +73,11 @@ class RefinerConfig:
     64 px gives the final precision (roll in a smooth tube is the last thing to settle); lambda_s =
     0.01 because the log-depth loss is several times smaller than 1 - MS-SSIM (0.1 was slightly
     worse). tau and gamma (unpublished) are set so that the SDF term is negligible 1 mm from the wall:
-    with tau = 1 mm it outweighed the depth term on the centerline of thin airways."""
+    with tau = 1 mm it outweighed the depth term on the centerline of thin airways. A tracker prior on
+    the rotation, 0.1 * theta^2 at the coarse levels only, stops most of the rolled-basin jumps (mean
+    rotation error 0.277 -> 0.213 rad on ATM-like deep phantoms 206-207, 0.203 -> 0.163 on 200-203;
+    translation slightly lower too), at the price of a few precise pairs (within 1 mm / 0.05 rad:
+    20 -> 19 %, 31 -> 26 %); in the objective at every level it biased the result more."""
 
     optimizer: Literal["lm", "adam"] = "lm"
     """`lm`: Levenberg-Marquardt on the log-depth residual; `adam`: first-order steps (paper)."""
@@ -116,6 +120,17 @@ class RefinerConfig:
     max_translation_mm: float = float("inf")
     """trust region (lm): a step that moves the camera centre more than this from the initial pose is
     refused (off by default)."""
+    prior_rot: float = 0.1
+    """weight (per rad^2) of the tracker prior `prior_rot * 2 (1 - cos theta)` (~ theta^2), theta the
+    angle between the pose and the initial (tracked) one: the tracked pose is informative, and in a
+    round airway the depth barely constrains roll, so without it a few pairs jump into a wrong, rolled
+    basin. 0: off."""
+    prior_trans: float = 0.0
+    """weight (per mm^2) of the tracker prior `prior_trans * |t - t_0|^2` on the camera centre. 0: off."""
+    prior_levels: Literal["all", "coarse"] = "coarse"
+    """where the prior is part of the loss: `all` levels (a MAP estimate, biased towards the tracked
+    pose), or only the `coarse` ones, before the last (it helps pick the basin, and the finest level
+    then converges, and selects the result, by the depth and SDF terms alone)."""
     start_angles_rad: tuple[float, ...] = (0.25, 0.5)
     """extra starts: the initial pose turned by +-a about the camera x and y axes for each a
     (4 starts per angle), besides the initial pose itself."""
@@ -133,6 +148,10 @@ class RefinerConfig:
             raise ValueError("sizes and steps must be non-empty and of equal length")
         if min(self.sizes) < 8 or min(self.steps) < 0 or self.outer < 1:
             raise ValueError("sizes must be >= 8 px, steps >= 0 and outer >= 1")
+        if not (self.prior_rot >= 0 and self.prior_trans >= 0):
+            raise ValueError("prior_rot and prior_trans must be >= 0")
+        if self.prior_levels not in ("all", "coarse"):
+            raise ValueError(f"prior_levels must be 'all' or 'coarse', got {self.prior_levels!r}")
 
     @classmethod
     def paper(cls, **overrides) -> "RefinerConfig":
@@ -197,6 +216,7 @@ class Refiner:
         self._sdf, self._world_to_index = sdf.torch(dtype=torch.float64)
         self._sdf_step = 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min())
         self._cast_s = 0.0
+        self._prior_on = False
 
     # ----------------------------------------------------------------------------------------------
     def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
@@ -219,6 +239,7 @@ class Refiner:
         for k in range(cfg.outer):
             for li, (level, n_steps) in enumerate(zip(levels, cfg.steps)):
                 first = k == 0 and li == 0  # only the first level records its starting poses
+                self._prior_on = self._prior_at(li)
                 step = self._lm if cfg.optimizer == "lm" else self._adam
                 T, cost = step(T, level, n_steps, visited, final=level.camera == final.camera, first=first)
                 if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
@@ -226,6 +247,7 @@ class Refiner:
         t_opt = time.perf_counter()
         cast_opt = self._cast_s
 
+        self._prior_on = self._prior_at(len(levels) - 1)
         poses, losses = visited.poses(), visited.losses()
         unknown = torch.isnan(losses)
         if unknown.any():
@@ -241,12 +263,16 @@ class Refiner:
         return RefineResult(pose=traj[-1].copy(), trajectory=traj, losses=loss_np, timings=timings)
 
     def loss(self, T_world_cam: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
-             camera: Camera, size: int | None = None) -> np.ndarray:
+             camera: Camera, size: int | None = None, T_init: np.ndarray | torch.Tensor | None = None
+             ) -> np.ndarray:
         """The refiner's loss `(B,)` of poses `(B, 4, 4)` or `(4, 4)` at `size` px (default: the finest
-        level), the quantity `refine` minimises and selects its result by."""
+        level), the quantity `refine` selects its result by; the tracker prior (where it is on at the
+        finest level) is taken w.r.t. `T_init` (default: the first pose)."""
         T = _as_pose(T_world_cam)
         T = T[None] if T.ndim == 2 else T
         level = self._level(target_depth, camera, self.config.sizes[-1] if size is None else size)
+        self._T_init = T[0] if T_init is None else _as_pose(T_init)
+        self._prior_on = self._prior_at(len(self.config.sizes) - 1)
         return self._evaluate(T, level).cost.numpy()
 
     # ----------------------------------------------------------------------------------------------
@@ -316,17 +342,56 @@ class Refiner:
             else:
                 s = self._sdf_value(T)
             f, f1, f2 = sdf_loss_derivatives(s, cfg.sdf)
-            cost = cfg.lambda_r * render + cfg.lambda_s * f
+            cost = cfg.lambda_r * render + cfg.lambda_s * f + self._prior(T)
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
                 return _Eval(cost)
             grad, hess = self._render_model(dr, level)
+            self._add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so
             # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
             a = (T[:, :3, :3].transpose(1, 2) @ grad_s[..., None]).squeeze(-1)
             grad[:, :3] += cfg.lambda_s * f1[:, None] * a
             hess[:, :3, :3] += cfg.lambda_s * f2.clamp_min(0.0)[:, None, None] * (a[:, :, None] * a[:, None, :])
         return _Eval(cost, grad, hess)
+
+    def _prior_at(self, level_index: int) -> bool:
+        cfg = self.config
+        on = cfg.prior_levels == "all" or level_index < len(cfg.sizes) - 1
+        return on and (cfg.prior_rot > 0 or cfg.prior_trans > 0)
+
+    def _prior(self, T: torch.Tensor) -> torch.Tensor:
+        """Tracker prior `(B,)`: `prior_rot * 2 (1 - cos theta) + prior_trans * |t - t_0|^2` w.r.t. the
+        initial pose (`2 (1 - cos theta) = 3 - tr(R_0^T R)`: smooth, also for autograd at theta = 0);
+        zero at a level where it is off (`prior_levels`)."""
+        cfg = self.config
+        cost = torch.zeros(T.shape[0], dtype=T.dtype)
+        if not self._prior_on:
+            return cost
+        if cfg.prior_rot > 0:
+            M = self._T_init[None, :3, :3].transpose(1, 2).to(T.dtype) @ T[:, :3, :3]
+            cost = cost + cfg.prior_rot * (3.0 - torch.diagonal(M, dim1=1, dim2=2).sum(-1))
+        if cfg.prior_trans > 0:
+            cost = cost + cfg.prior_trans * (T[:, :3, 3] - self._T_init[:3, 3]).square().sum(-1)
+        return cost
+
+    def _add_prior_model(self, T: torch.Tensor, grad: torch.Tensor, hess: torch.Tensor) -> None:
+        """Add the prior's gradient and Gauss-Newton matrix w.r.t. a right increment, in place: with
+        `M = R_0^T R`, `d tr(M exp(w^)) / dw = -2 vee((M - M^T) / 2)` (= -2 sin(theta) n), so the rotation
+        part is `2 vee(skew M)`, `2 I`; the centre moves by `R v`, so the translation part is
+        `2 R^T (t - t_0)`, `2 I`."""
+        cfg = self.config
+        if not self._prior_on:
+            return
+        eye = torch.eye(3, dtype=torch.float64)
+        if cfg.prior_rot > 0:
+            M = self._T_init[None, :3, :3].transpose(1, 2) @ T[:, :3, :3]
+            grad[:, 3:] += 2 * cfg.prior_rot * vee(M)  # vee takes the antisymmetric part
+            hess[:, 3:, 3:] += 2 * cfg.prior_rot * eye
+        if cfg.prior_trans > 0:
+            dt = (T[:, :3, 3] - self._T_init[:3, 3])[..., None]
+            grad[:, :3] += 2 * cfg.prior_trans * (T[:, :3, :3].transpose(1, 2) @ dt).squeeze(-1)
+            hess[:, :3, :3] += 2 * cfg.prior_trans * eye
 
     def _render_model(self, dr, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
@@ -430,7 +495,8 @@ class Refiner:
         tri = self._cast(T, level.camera)
         dr = self.renderer.reintersect(T.to(torch.float32), level.camera, tri)
         render = self._render_cost(dr.depth, dr.valid, level).to(torch.float64)
-        return cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
+        return (cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
+                + self._prior(T))
 
 
 class _Visited:

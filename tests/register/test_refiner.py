@@ -139,3 +139,42 @@ def test_trust_region_bounds_every_visited_pose(small_case, renderer, camera):
     for T in res.trajectory:
         assert rotation_error_rad(T, T0) <= 0.3 + 1e-9
         assert translation_error_mm(T, T0) <= 1.0 + 1e-9
+
+
+def test_tracker_prior_gradient_matches_finite_differences(small_case, renderer):
+    ref = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=0.7, prior_trans=0.3, prior_levels="all"))
+    torch.manual_seed(0)
+    ref._T_init = se3_exp(torch.randn(6, dtype=torch.float64))
+    ref._prior_on = True
+    T = ref._T_init[None] @ se3_exp(0.5 * torch.randn(1, 6, dtype=torch.float64))
+    grad, hess = torch.zeros(1, 6, dtype=torch.float64), torch.zeros(1, 6, 6, dtype=torch.float64)
+    ref._add_prior_model(T, grad, hess)
+    fd = []
+    for i in range(6):
+        e = torch.zeros(1, 6, dtype=torch.float64)
+        e[0, i] = 1e-6
+        fd.append(float((ref._prior(T @ se3_exp(e)) - ref._prior(T @ se3_exp(-e)))[0] / 2e-6))
+    np.testing.assert_allclose(grad[0].numpy(), fd, rtol=1e-5, atol=1e-8)
+    assert float(ref._prior(ref._T_init[None])[0]) == 0.0
+    np.testing.assert_allclose(torch.diagonal(hess[0]).numpy(), [0.6] * 3 + [1.4] * 3)
+
+
+def test_a_strong_prior_holds_the_pose_and_the_coarse_prior_leaves_the_final_level_free(small_case, renderer, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=9)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T0 = _perturb(T_gt, 1.0, 0.15, np.random.default_rng(9))
+    free = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=0.0)).refine(T0, d, camera)
+    held = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=100.0, prior_levels="all")).refine(T0, d, camera)
+    assert rotation_error_rad(free.pose, T_gt) < 0.02
+    assert rotation_error_rad(held.pose, T0) < 0.3 * rotation_error_rad(free.pose, T0)
+    coarse = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=100.0, prior_levels="coarse"))
+    res = coarse.refine(T0, d, camera)
+    # the finest level optimises and selects without the prior, so the result is no worse than T0 by the
+    # plain loss, and the loss it reports is the plain loss
+    plain = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=0.0))
+    np.testing.assert_allclose(res.losses[-1], plain.loss(res.pose, d, camera)[0], rtol=1e-6)
+    assert res.losses[-1] <= plain.loss(T0, d, camera)[0]
+    with pytest.raises(ValueError):
+        RefinerConfig(prior_levels="final")
+    with pytest.raises(ValueError):
+        RefinerConfig(prior_rot=-1.0)
