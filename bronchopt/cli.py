@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_make_dataset_parser(sub)
     add_validate_dataset_parser(sub)
-    from bronchopt.train.depth import add_train_parser
+    from bronchopt.train.cli import add_train_parser
 
     add_train_parser(sub)
 

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import check_keys
-from bronchopt.errors import InputError
+from bronchopt.models.checkpoint import build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
     "DepthEstimator",
@@ -212,15 +212,9 @@ class DepthNetEstimator:
 
 
 def save_depth_net(net: DepthNet, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
-    """Write an inference checkpoint: format, architecture, weights (float16 when `half`), `meta`."""
-    from bronchopt.fileio import atomic_path
-
-    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
-             for k, v in net.state_dict().items()}
-    payload = {"format": CHECKPOINT_FORMAT, "config": asdict(net.config), "state_dict": state,
-               "meta": meta or {}}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    """Write an inference checkpoint (`models/checkpoint.py`): architecture, weights (float16 when
+    `half`), `meta`."""
+    save_checkpoint(net, path, CHECKPOINT_FORMAT, asdict(net.config), meta, half)
 
 
 def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
@@ -233,24 +227,7 @@ def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
         InputError: the file is missing or is not a depth-network checkpoint.
     """
     path = SHIPPED_CHECKPOINT if path is None else Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such depth-network checkpoint.")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a corrupt or foreign file
-        raise InputError(f"{path}: cannot read the depth-network checkpoint ({type(e).__name__}).") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (write one with `bronchopt train depth`).")
-    try:
-        config = DepthNetConfig.from_dict(payload["config"])
-        net = DepthNet(config)
-        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise InputError(f"{path}: the checkpoint does not match the DepthNet architecture ({e}).") from None
+    net, _ = build_from_checkpoint(path, CHECKPOINT_FORMAT, "depth-network", "bronchopt train depth",
+                                   lambda c: DepthNet(DepthNetConfig.from_dict(c)))
     return DepthNetEstimator(net)
-
-
-def parameter_count(net: nn.Module) -> int:
-    """Number of trainable parameters."""
-    return sum(p.numel() for p in net.parameters() if p.requires_grad)
 

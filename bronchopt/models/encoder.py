@@ -404,3 +404,43 @@ def load_dinov3(encoder: BronchoEncoder, path: str | Path) -> BronchoEncoder:
 
 def _first(names: list[str], n: int = 4) -> str:
     return ", ".join(names[:n]) + (", ..." if len(names) > n else "")
+
+
+ENCODER_CHECKPOINT_FORMAT = "bronchopt-encoder/1"
+SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "weights" / "encoder.pt"
+
+
+def save_encoder(encoder: BronchoEncoder, path: str | Path, meta: dict | None = None) -> None:
+    """Write an inference checkpoint (`models/checkpoint.py`, format "bronchopt-encoder/1"): the
+    architecture, the weights in float16, `meta`. The RoPE periods stay float32, since they are
+    fixed numbers rather than learned weights and float16 would shift them by up to 5e-4."""
+    import copy
+    from dataclasses import asdict
+
+    from bronchopt.models.checkpoint import save_checkpoint
+
+    export = copy.deepcopy(encoder).cpu().half()
+    export.rope.periods = encoder.rope.periods.detach().float().cpu()
+    save_checkpoint(export, path, ENCODER_CHECKPOINT_FORMAT, asdict(encoder.config), meta, half=False)
+
+
+def load_encoder(path: str | Path | None = None) -> BronchoEncoder:
+    """Load a `BronchoEncoder` written by `save_encoder` (CPU, float32, eval mode).
+
+    Args:
+        path: e.g. `RUN_DIR/encoder.pt` of `bronchopt train encoder`; None = the shipped
+            `bronchopt/weights/encoder.pt`.
+    Raises:
+        InputError: the file is missing, unreadable, not an encoder checkpoint, or its weights do not
+            fit its architecture.
+    """
+    from bronchopt.models.checkpoint import build_from_checkpoint
+
+    if path is None:
+        if not SHIPPED_ENCODER.is_file():
+            raise InputError(f"{SHIPPED_ENCODER}: no encoder is shipped yet; train one with `bronchopt train "
+                             f"encoder` and pass its encoder.pt.")
+        path = SHIPPED_ENCODER
+    encoder, _ = build_from_checkpoint(path, ENCODER_CHECKPOINT_FORMAT, "encoder", "bronchopt train encoder",
+                                       lambda c: BronchoEncoder(EncoderConfig.from_dict(c)))
+    return encoder

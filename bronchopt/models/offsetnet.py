@@ -18,12 +18,15 @@ give 1.1 M parameters in all.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Literal
 
 import torch
 from torch import nn
 
 from bronchopt.config import check_keys
+from bronchopt.errors import InputError
+from bronchopt.models.checkpoint import build_from_checkpoint, save_checkpoint
 from bronchopt.models.encoder import depth_to_input, rgb_to_input
 from bronchopt.models.pose_net import apply_update
 
@@ -132,3 +135,39 @@ class OffsetNet(nn.Module):
         delta = self.head(g) * self.scale.to(g.dtype)
         pose = None if T_init is None else apply_update(T_init, delta)
         return OffsetNetOutput(delta=delta, pose=pose)
+
+
+# --- inference checkpoints ---------------------------------------------------------------------------
+
+__all__ += ["save_offsetnet", "load_offsetnet", "OFFSETNET_FORMAT", "SHIPPED_OFFSETNET"]
+
+OFFSETNET_FORMAT = "bronchopt-offsetnet/1"
+SHIPPED_OFFSETNET = Path(__file__).resolve().parents[1] / "weights" / "offsetnet.pt"
+
+
+def save_offsetnet(net: OffsetNet, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
+    """Write an inference checkpoint (`models/checkpoint.py`, format `bronchopt-offsetnet/1`):
+    architecture, weights (float16 when `half`) and `meta` (`bronchopt train offsetnet` stores `size`,
+    the side the network was trained at, there)."""
+    save_checkpoint(net, path, OFFSETNET_FORMAT, net.config.to_dict(), meta, half)
+
+
+def load_offsetnet(path: str | Path | None = None) -> OffsetNet:
+    """Load an `OffsetNet` checkpoint (CPU, eval mode, float32 weights).
+
+    Args:
+        path: a file written by `save_offsetnet` (e.g. `RUN_DIR/offsetnet.pt` of `bronchopt train
+            offsetnet`); None = the shipped `bronchopt/weights/offsetnet.pt`.
+    Returns:
+        The network; `net.meta` holds the checkpoint's meta dict (e.g. `size`).
+    Raises:
+        InputError: the file is missing or is not an OffsetNet checkpoint.
+    """
+    if path is None and not SHIPPED_OFFSETNET.is_file():
+        raise InputError(f"{SHIPPED_OFFSETNET}: no OffsetNet weights are shipped yet; train them with "
+                         "`bronchopt train offsetnet` and copy RUN_DIR/offsetnet.pt there.")
+    net, payload = build_from_checkpoint(SHIPPED_OFFSETNET if path is None else path, OFFSETNET_FORMAT,
+                                         "OffsetNet", "bronchopt train offsetnet",
+                                         lambda c: OffsetNet(OffsetNetConfig.from_dict(c)))
+    net.meta = payload.get("meta", {})
+    return net

@@ -34,8 +34,9 @@ of a millimetre and milliradian, and a zero raw head returns the input pose exac
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable, Literal, Union
+from typing import Callable, Literal, Protocol, Union
 
 import torch
 import torch.nn.functional as F
@@ -57,6 +58,9 @@ __all__ = [
     "LoFTRLayer",
     "sine_position_encoding",
     "apply_update",
+    "iterate",
+    "iterate_features",
+    "StepHead",
     "RenderDepthFn",
 ]
 
@@ -298,57 +302,97 @@ class PoseNet(nn.Module):
         gain = (self.scales * conf).repeat_interleave(3, dim=-1)  # (B, 6): [t, t, t, r, r, r]
         return PoseNetOutput(delta=gain * raw, confidence=conf)
 
-    def iterate(
-        self,
-        encoder: BronchoEncoder,
-        rgb: torch.Tensor,
-        T_init: torch.Tensor,
-        render_depth_fn: RenderDepthFn,
-        camera: Camera,
-        steps: int | None = None,
-    ) -> PoseIterations:
-        """Refine `T_init` for `steps` steps (default `config.steps`); see the module docstring.
+    def iterate(self, encoder: BronchoEncoder, rgb: torch.Tensor, T_init: torch.Tensor,
+                render_depth_fn: RenderDepthFn, camera: Camera, steps: int | None = None) -> PoseIterations:
+        """The refinement loop with this network (module-level `iterate`)."""
+        return iterate(self, encoder, rgb, T_init, render_depth_fn, camera, steps)
 
-        Args:
-            encoder: the Broncho Encoder (its gradients flow if it is in training; freeze it to fine-tune
-                the pose network alone).
-            rgb: (B, 3, H, W) frames in [0, 1].
-            T_init: (B, 4, 4) `T_world_cam` to start from, mm.
-            render_depth_fn: `render(T_world_cam (B, 4, 4), camera) -> depth (B, H, W) mm` or an object with
-                `.depth` (e.g. a `DepthRenderer`); called without gradient on detached poses.
-            camera: intrinsics of the `H x W` frames.
-        Returns:
-            `PoseIterations` with every step's pose (N, B, 4, 4).
-        """
-        steps = self.config.steps if steps is None else steps
-        if rgb.ndim != 4 or rgb.shape[1] != 3 or rgb.shape[-2:] != (camera.height, camera.width):
-            raise ValueError(f"rgb must be (B, 3, {camera.height}, {camera.width}) for the camera, got "
-                             f"{tuple(rgb.shape)}")
-        if T_init.shape != (rgb.shape[0], 4, 4):
-            raise ValueError(f"T_init must be ({rgb.shape[0]}, 4, 4), got {tuple(T_init.shape)}")
-        F_I = encoder(rgb_to_input(rgb)).features
-        T = T_init.detach()
-        poses, deltas, confs, fractions = [], [], [], []
-        T_ref = depth = F_d = None
-        eye = torch.eye(4, dtype=T.dtype, device=T.device)
-        for i in range(steps):
-            T_cur = T.detach()
-            if F_d is None or self.config.depth_source == "render":
-                T_ref = T_cur
-                depth = _render(render_depth_fn, T_ref, camera)
-                F_d = encoder(depth_to_input(depth)).features
-            # Exactly the identity where the depth was just rendered at the current pose.
-            T_ref_cur = eye if T_ref is T_cur else relative_pose(T_ref, T_cur)
-            warp = warp_features(F_d, depth, T_ref_cur, camera, self.config.warp)
-            F_w, valid = warp.features, warp.valid
-            out = self(F_I, F_w, valid)
-            T = apply_update(T.detach(), out.delta)
-            poses.append(T)
-            deltas.append(out.delta)
-            confs.append(out.confidence)
-            fractions.append(valid.flatten(1).float().mean(1))
-        return PoseIterations(poses=torch.stack(poses), deltas=torch.stack(deltas),
-                              confidences=torch.stack(confs), valid_fraction=torch.stack(fractions))
+    def iterate_features(self, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
+                         camera: Camera, steps: int | None = None) -> PoseIterations:
+        """The loop from precomputed features (module-level `iterate_features`)."""
+        return iterate_features(self, F_I, F_d, depth, T_init, camera, steps)
+
+
+class StepHead(Protocol):
+    """A network that predicts one step's update from aligned feature maps (`PoseNet`, `PoseMLP`):
+    `head(F_I, F_d_warped, valid) -> PoseNetOutput`, with `config.steps`, `config.depth_source` and
+    `config.warp` for the loop."""
+
+    config: object
+
+    def __call__(self, F_I: torch.Tensor, F_d: torch.Tensor, valid: torch.Tensor | None = None
+                 ) -> PoseNetOutput: ...
+
+
+def iterate(head: StepHead, encoder: BronchoEncoder, rgb: torch.Tensor, T_init: torch.Tensor,
+            render_depth_fn: RenderDepthFn, camera: Camera, steps: int | None = None) -> PoseIterations:
+    """Refine `T_init` for `steps` steps (default `head.config.steps`); see the module docstring.
+
+    Args:
+        head: the step network (`PoseNet` or `PoseMLP`).
+        encoder: the Broncho Encoder (its gradients flow if it is in training; freeze it to fine-tune
+            the head alone).
+        rgb: (B, 3, H, W) frames in [0, 1].
+        T_init: (B, 4, 4) `T_world_cam` to start from, mm.
+        render_depth_fn: `render(T_world_cam (B, 4, 4), camera) -> depth (B, H, W) mm` or an object with
+            `.depth` (e.g. a `DepthRenderer`); called without gradient on detached poses.
+        camera: intrinsics of the `H x W` frames.
+    Returns:
+        `PoseIterations` with every step's pose (N, B, 4, 4).
+    """
+    if rgb.ndim != 4 or rgb.shape[1] != 3 or rgb.shape[-2:] != (camera.height, camera.width):
+        raise ValueError(f"rgb must be (B, 3, {camera.height}, {camera.width}) for the camera, got "
+                         f"{tuple(rgb.shape)}")
+    if T_init.shape != (rgb.shape[0], 4, 4):
+        raise ValueError(f"T_init must be ({rgb.shape[0]}, 4, 4), got {tuple(T_init.shape)}")
+    F_I = encoder(rgb_to_input(rgb)).features
+
+    def render_features(T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        depth = _render(render_depth_fn, T, camera)
+        return encoder(depth_to_input(depth)).features, depth
+
+    return _loop(head, F_I, T_init, camera, steps, render_features)
+
+
+def iterate_features(head: StepHead, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor,
+                     T_init: torch.Tensor, camera: Camera, steps: int | None = None) -> PoseIterations:
+    """`iterate` from encoder features computed beforehand (`depth_source="warp"` only): `F_I`, `F_d`
+    (B, D, h, w) of the frame and of `depth` (B, H, W) mm rendered at `T_init` (B, 4, 4). Training
+    with a frozen encoder uses it on cached features."""
+    if getattr(head.config, "depth_source", "warp") != "warp":
+        raise ValueError("iterate_features needs depth_source='warp' (the depth is given once, at T_init)")
+    if depth.shape != (T_init.shape[0], camera.height, camera.width):
+        raise ValueError(f"depth must be ({T_init.shape[0]}, {camera.height}, {camera.width}), got "
+                         f"{tuple(depth.shape)}")
+    return _loop(head, F_I, T_init, camera, steps, None, first=(F_d, depth.to(T_init.dtype)))
+
+
+def _loop(head: StepHead, F_I: torch.Tensor, T_init: torch.Tensor, camera: Camera, steps: int | None,
+          render_features, first: tuple[torch.Tensor, torch.Tensor] | None = None) -> PoseIterations:
+    """The update loop shared by `iterate` and `iterate_features`."""
+    cfg = head.config
+    steps = cfg.steps if steps is None else steps
+    T = T_init.detach()
+    poses, deltas, confs, fractions = [], [], [], []
+    T_ref = depth = F_d = None
+    eye = torch.eye(4, dtype=T.dtype, device=T.device)
+    for i in range(steps):
+        T_cur = T.detach()
+        if F_d is None or cfg.depth_source == "render":
+            T_ref = T_cur
+            F_d, depth = first if (first is not None and i == 0) else render_features(T_ref)
+        # Exactly the identity where the depth was just rendered at the current pose.
+        T_ref_cur = eye if T_ref is T_cur else relative_pose(T_ref, T_cur)
+        warp = warp_features(F_d, depth, T_ref_cur, camera, cfg.warp)
+        F_w, valid = warp.features, warp.valid
+        out = head(F_I, F_w, valid)
+        T = apply_update(T.detach(), out.delta)
+        poses.append(T)
+        deltas.append(out.delta)
+        confs.append(out.confidence)
+        fractions.append(valid.flatten(1).float().mean(1))
+    return PoseIterations(poses=torch.stack(poses), deltas=torch.stack(deltas),
+                          confidences=torch.stack(confs), valid_fraction=torch.stack(fractions))
 
 
 def _render(fn: RenderDepthFn, T_world_cam: torch.Tensor, camera: Camera) -> torch.Tensor:
@@ -359,3 +403,38 @@ def _render(fn: RenderDepthFn, T_world_cam: torch.Tensor, camera: Camera) -> tor
         raise ValueError(f"render_depth_fn must return depth ({T_world_cam.shape[0]}, {camera.height}, "
                          f"{camera.width}), got {getattr(depth, 'shape', type(depth).__name__)}")
     return depth.detach().to(T_world_cam.dtype)
+
+
+# --- checkpoints -------------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = "bronchopt-pose-net/1"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "pose_net.pt"
+
+
+def save_pose_head(net: nn.Module, path: str | Path, size: int, meta: dict | None = None) -> None:
+    """Write a pose head (`PoseNet` or `PoseMLP`) with the frame side `size` it was trained at."""
+    from bronchopt.models.checkpoint import save_checkpoint
+    from bronchopt.models.pose_mlp import PoseMLP
+
+    head = "mlp" if isinstance(net, PoseMLP) else "poseopt"
+    save_checkpoint(net, path, CHECKPOINT_FORMAT, {"head": head, "size": size, "net": asdict(net.config)}, meta)
+
+
+def load_pose_head(path: str | Path | None = None) -> tuple[nn.Module, int]:
+    """`(pose head in eval mode, frame side it was trained at)` from a `save_pose_head` file; None =
+    the shipped `bronchopt/weights/pose_net.pt`.
+
+    Raises:
+        InputError: missing or foreign file, or weights that do not fit.
+    """
+    from bronchopt.models.checkpoint import build_from_checkpoint
+    from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
+
+    def build(c: dict) -> nn.Module:
+        if c.get("head") == "mlp":
+            return PoseMLP(PoseMLPConfig.from_dict(c["net"]))
+        return PoseNet(PoseNetConfig.from_dict(c["net"]))
+
+    path = SHIPPED_CHECKPOINT if path is None else Path(path)
+    net, payload = build_from_checkpoint(path, CHECKPOINT_FORMAT, "pose-network", "bronchopt train pose", build)
+    return net, int(payload["config"]["size"])

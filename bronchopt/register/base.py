@@ -68,6 +68,16 @@ _BUILTIN: dict[str, str] = {
     "diffrend": "bronchopt.register.diffrend:diffrend",
     "diffrend-best": "bronchopt.register.diffrend:diffrend_best",
     "diffrend-oracle": "bronchopt.register.diffrend:diffrend_oracle",
+    "offsetnet": "bronchopt.register.offsetnet:offsetnet",
+    "bronchopt": "bronchopt.register.pipeline:bronchopt",
+    "bronchopt-no-diffrend": "bronchopt.register.pipeline:bronchopt_no_diffrend",
+    "bronchopt-mlp-diffrend": "bronchopt.register.pipeline:bronchopt_mlp_diffrend",
+    "bronchopt-mlp": "bronchopt.register.pipeline:bronchopt_mlp",
+    "bronchopt-untuned": "bronchopt.register.pipeline:bronchopt_untuned",
+    "bronchopt-untuned-no-diffrend": "bronchopt.register.pipeline:bronchopt_untuned_no_diffrend",
+    "bronchopt-untuned-mlp-diffrend": "bronchopt.register.pipeline:bronchopt_untuned_mlp_diffrend",
+    "bronchopt-untuned-mlp": "bronchopt.register.pipeline:bronchopt_untuned_mlp",
+    "bronchopt-oracle": "bronchopt.register.pipeline:bronchopt_oracle",
 }
 _REGISTERED: dict[str, MethodFactory] = {}
 

@@ -53,7 +53,8 @@ class DiffRendMethod:
         self._estimator = estimator
         self._refiners: dict[str, Refiner] = {}
 
-    def _refiner(self, case: Case) -> tuple[Refiner, float]:
+    def refiner_for(self, case: Case) -> tuple[Refiner, float]:
+        """The case's refiner (built on first use) and the seconds spent building it now."""
         key = str(case.root)
         if key in self._refiners:
             return self._refiners[key], 0.0
@@ -64,7 +65,8 @@ class DiffRendMethod:
         self._refiners[key] = refiner
         return refiner, time.perf_counter() - t0
 
-    def _target_depth(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
+    def target_depth(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
+        """The depth the refiner aligns to: the estimate from the frame's RGB (or the true depth)."""
         if self.depth == "oracle":
             if frame.true_depth is None:
                 raise ValueError("diffrend-oracle needs the frame's true depth (frame.true_depth is None)")
@@ -82,9 +84,9 @@ class DiffRendMethod:
         return d
 
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
-        refiner, setup_s = self._refiner(case)
+        refiner, setup_s = self.refiner_for(case)
         t0 = time.perf_counter()
-        target = self._target_depth(frame, camera)
+        target = self.target_depth(frame, camera)
         t1 = time.perf_counter()
         result = refiner.refine(T_init, target, camera)
         t2 = time.perf_counter()

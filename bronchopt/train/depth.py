@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -42,10 +40,11 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from bronchopt import fileio
-from bronchopt.dataset.reader import BenchmarkDataset, load_dataset
+from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
-from bronchopt.models.depth_net import DepthNet, DepthNetConfig, parameter_count, resize_rgb, save_depth_net
-from bronchopt.train.loop import BEST, StepOutput, TrainConfig, fit, load_checkpoint
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, resize_rgb, save_depth_net
+from bronchopt.train.data import data_summary, split_train_val
+from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 
 __all__ = [
     "DepthTaskConfig",
@@ -55,7 +54,6 @@ __all__ = [
     "gradient_matching_loss",
     "resize_depth",
     "train_depth",
-    "add_train_parser",
     "add_train_depth_parser",
 ]
 
@@ -257,23 +255,6 @@ class DepthTask:
 
 # --- the run ---------------------------------------------------------------------------------------
 
-def _load_all(dirs: Sequence[str | Path], what: str) -> list[BenchmarkDataset]:
-    out = []
-    for d in dirs:
-        if not Path(d).is_dir():
-            raise InputError(f"{d}: no such {what} folder.")
-        out.append(load_dataset(d))
-    return out
-
-
-def _data_summary(datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[str] | None]) -> list[dict]:
-    return [{"root": str(Path(ds.root).resolve()), "mode": ds.mode,
-             "cases": [c for c in ds.cases if keep is None or c in keep],
-             "seed": ds.meta.get("seed"),
-             "appearance_seed": ds.meta.get("generator", {}).get("appearance", {}).get("texture_seed")}
-            for ds, keep in zip(datasets, cases)]
-
-
 def train_depth(
     data: Sequence[str | Path],
     out: str | Path,
@@ -300,30 +281,14 @@ def train_depth(
         InputError: a folder that is not a finished dataset, no training view, a bad setting, or a
             run folder that holds another run.
     """
-    if not data:
-        raise InputError("Give at least one training dataset folder with --data.")
-    train_sets = _load_all(data, "training dataset")
-    train_cases: list[Sequence[str] | None] = [None] * len(train_sets)
-    if val:
-        val_sets, val_cases = _load_all(val, "validation dataset"), [None] * len(val)
-    elif sum(len(ds.cases) for ds in train_sets) >= 2:
-        last = train_sets[-1]
-        held = list(last.cases)[-1]
-        if len(last.cases) == 1:
-            val_sets, val_cases = [train_sets.pop()], [None]
-            train_cases.pop()
-        else:
-            val_sets, val_cases = [last], [[held]]
-            train_cases[-1] = [c for c in last.cases if c != held]
-    else:
-        val_sets, val_cases = [], []
+    train_sets, train_cases, val_sets, val_cases = split_train_val(data, val)
     size = task_config.net.size
     train_views = DepthViews(train_sets, size, task_config.init_views, train_cases)
     val_views = DepthViews(val_sets, size, task_config.init_views, val_cases) if val_sets else None
     if not len(train_views):
         raise InputError("The training datasets hold no frame.")
     config = {"task": "depth", "train": asdict(train_config), "depth": task_config.to_dict(),
-              "data": _data_summary(train_sets, train_cases), "val": _data_summary(val_sets, val_cases),
+              "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
               "views": {"train": len(train_views), "val": len(val_views) if val_views else 0}}
     torch.manual_seed(train_config.seed)
     net = DepthNet(task_config.net)
@@ -331,14 +296,7 @@ def train_depth(
                   resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train depth")
     if len(history.epochs) < train_config.epochs:
         return {}
-    best = load_checkpoint(out, BEST)
-    net.load_state_dict(best["model"])
-    meta = {
-        "format": "bronchopt-depth-net-meta/1", "parameters": parameter_count(net),
-        "best_epoch": best["epoch"], "best": best["record"], "epochs": history.epochs,
-        "train_seconds": round(history.seconds, 1), "threads": train_config.threads,
-        "machine": f"{platform.platform()}; {os.cpu_count()} CPU(s); torch {torch.__version__}", "config": config,
-    }
+    meta = best_export_meta(net, out, history, train_config, config, "bronchopt-depth-net-meta/1")
     save_depth_net(net.cpu(), Path(out) / EXPORT, meta={k: meta[k] for k in ("parameters", "best_epoch",
                                                                               "train_seconds")})
     fileio.write_json(Path(out) / "depth_net.json", meta)
@@ -346,14 +304,6 @@ def train_depth(
 
 
 # --- command line ----------------------------------------------------------------------------------
-
-def add_train_parser(subparsers) -> argparse.ArgumentParser:
-    """Register `bronchopt train` (with its task sub-commands, so far `depth`) on argparse subparsers."""
-    p = subparsers.add_parser("train", help="train a network (depth, ...) on rendered datasets")
-    tasks = p.add_subparsers(dest="task", required=True, metavar="TASK")
-    add_train_depth_parser(tasks)
-    return p
-
 
 def add_train_depth_parser(subparsers) -> argparse.ArgumentParser:
     """Register `depth` on the subparsers of `bronchopt train`."""

@@ -43,7 +43,7 @@ from bronchopt import fileio
 from bronchopt.errors import InputError
 
 __all__ = ["TrainConfig", "StepOutput", "Task", "History", "fit", "load_checkpoint", "plot_history", "CHECKPOINT",
-           "BEST"]
+           "BEST", "best_export_meta"]
 
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"
@@ -491,3 +491,21 @@ def plot_history(history: History, path: str | Path) -> None:
     with fileio.atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def best_export_meta(model: nn.Module, run_dir: str | Path, history: History, train_config: TrainConfig,
+                     config: dict, fmt: str, counted: nn.Module | None = None, **extra) -> dict:
+    """Load the best epoch's weights (`best.pt`) into `model` and return the metadata of its export:
+    format, parameter count (of `counted`, default `model`), best epoch and its losses, every epoch's
+    record, training seconds, threads, machine, the run's config, and `extra` fields."""
+    import platform
+
+    best = load_checkpoint(run_dir, BEST)
+    model.load_state_dict(best["model"])
+    counted = model if counted is None else counted
+    return {"format": fmt, "parameters": sum(p.numel() for p in counted.parameters() if p.requires_grad),
+            **extra, "best_epoch": best["epoch"], "best": best["record"], "epochs": history.epochs,
+            "train_seconds": round(history.seconds, 1), "threads": train_config.threads,
+            "machine": f"{platform.platform()}; {os.cpu_count()} CPU(s); torch {torch.__version__}",
+            "config": config}
+

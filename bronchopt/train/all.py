@@ -1,0 +1,270 @@
+"""`bronchopt train all`: every network of the pipeline from procedural phantoms only, in order.
+
+    RUN/phantoms/pS.nii.gz   bronchopt phantom --seed S              (S: the preset's seeds)
+    RUN/cases/pS/            bronchopt prepare
+    RUN/data/pS/             bronchopt make-dataset --mode train --seed S --appearance-seed S
+    RUN/runs/depth/          bronchopt train depth        -> depth_net.pt
+    RUN/runs/encoder/        bronchopt train encoder      -> encoder.pt (InfoNCE fine-tuning)
+    RUN/encoder_untuned.pt   the same encoder at its seeded initialisation (the "untuned" ablation)
+    RUN/runs/offsetnet/      bronchopt train offsetnet    -> offsetnet.pt
+    RUN/runs/pose/           bronchopt train pose         -> pose_net.pt   (PoseOpt, tuned encoder)
+    RUN/runs/pose_mlp/       ... --head mlp               -> pose_net.pt   (MLP, tuned encoder)
+    RUN/runs/pose_untuned/   ... untuned encoder          -> pose_net.pt
+    RUN/runs/pose_mlp_untuned/
+    RUN/train_all.json       per stage: seconds, outputs; the preset
+    RUN/weights/             the exports under their shipped names (copy them to bronchopt/weights/,
+                             or pass --ship)
+
+The last phantom seed is the validation case of every task. A stage whose export already exists is
+skipped, so an interrupted run continues with `bronchopt train all --out RUN` (a stage interrupted
+mid-way restarts from its own checkpoint). Never put a real case in the data: the evaluation case
+must stay unseen.
+
+Presets: `cpu` (the shipped weights: about 2 hours on 2 cores), `tiny` (a minute: tests and smoke
+runs), `paper` (ViT-S/16 at 224 px, paper epochs; initialise from an official DINOv3 file with
+--dinov3; for a GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from bronchopt import fileio
+from bronchopt.errors import InputError
+from bronchopt.geometry.camera import DEFAULT_CAMERA
+
+__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "add_train_all_parser", "SHIPPED_NAMES"]
+
+# export of each stage -> its name in bronchopt/weights/
+SHIPPED_NAMES = {
+    "runs/depth/depth_net.pt": "depth_net.pt",
+    "runs/encoder/encoder.pt": "encoder.pt",
+    "encoder_untuned.pt": "encoder_untuned.pt",
+    "runs/offsetnet/offsetnet.pt": "offsetnet.pt",
+    "runs/pose/pose_net.pt": "pose_net.pt",
+    "runs/pose_mlp/pose_net.pt": "pose_mlp.pt",
+    "runs/pose_untuned/pose_net.pt": "pose_net_untuned.pt",
+    "runs/pose_mlp_untuned/pose_net.pt": "pose_mlp_untuned.pt",
+}
+
+
+@dataclass(frozen=True)
+class TrainAllPreset:
+    """What `train all` makes and how long each task trains.
+
+    Attributes:
+        seeds: phantom seeds; the last one is the validation case.
+        generations: phantom airway generations (None: the phantom default).
+        pairs: train-mode pairs per training phantom.
+        val_pairs: train-mode pairs of the validation phantom.
+        image_size: rendered image side (px).
+        size: side the encoder and pose heads work at.
+        encoder_preset, pose_preset: architecture presets.
+        epochs: task -> epochs.
+        lr: task -> peak learning rate.
+        batch: task -> batch size.
+        max_pose_pairs_per_case: pairs per case the pose heads train on (0: all).
+    """
+
+    seeds: tuple[int, ...] = (100, 101, 102, 103, 104, 105, 106, 107)
+    generations: int | None = None
+    pairs: int = 1000
+    val_pairs: int = 300
+    image_size: int = 200
+    size: int = 128
+    encoder_preset: str = "cpu"
+    pose_preset: str = "cpu"
+    epochs: dict = field(default_factory=lambda: {"depth": 6, "encoder": 2, "offsetnet": 8, "pose": 4, "mlp": 6})
+    lr: dict = field(default_factory=lambda: {"depth": 1e-3, "encoder": 3e-4, "offsetnet": 1e-3, "pose": 3e-4,
+                                              "mlp": 3e-4})
+    batch: dict = field(default_factory=lambda: {"depth": 16, "encoder": 32, "offsetnet": 32, "pose": 16,
+                                                 "mlp": 32})
+    max_pose_pairs_per_case: int = 600
+
+
+TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
+    "cpu": TrainAllPreset(),
+    "tiny": TrainAllPreset(seeds=(0, 1), generations=3, pairs=24, val_pairs=8, image_size=64, size=32,
+                           epochs={"depth": 1, "encoder": 1, "offsetnet": 1, "pose": 1, "mlp": 1},
+                           batch={"depth": 8, "encoder": 8, "offsetnet": 8, "pose": 8, "mlp": 8},
+                           max_pose_pairs_per_case=0),
+    "paper": TrainAllPreset(size=224, encoder_preset="vits16", pose_preset="paper",
+                            epochs={"depth": 20, "encoder": 300, "offsetnet": 50, "pose": 50, "mlp": 50},
+                            lr={"depth": 1e-3, "encoder": 1e-4, "offsetnet": 1e-3, "pose": 1e-4, "mlp": 1e-4},
+                            max_pose_pairs_per_case=0),
+}
+
+
+def _stage(log: dict, name: str, export: Path, run, progress_print) -> None:
+    """Run `run()` unless `export` exists; record its seconds in `log`."""
+    if export.is_file():
+        progress_print(f"[train all] {name}: {export} exists, skipped")
+        log.setdefault(name, {"skipped": True, "export": str(export)})
+        return
+    progress_print(f"[train all] {name} ...")
+    t0 = time.perf_counter()
+    run()
+    log[name] = {"seconds": round(time.perf_counter() - t0, 1), "export": str(export)}
+    if not export.is_file():
+        raise RuntimeError(f"stage {name} finished without writing {export}")
+
+
+def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"], threads: int = 2,
+              workers: int = 2, dinov3: str | Path | None = None, ship: bool = False, progress: bool = True,
+              log=print) -> dict:
+    """Make the phantom data and train every network into `out` (see the module docstring).
+
+    Returns train_all.json's content. Raises InputError on bad settings.
+    """
+    from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
+    from bronchopt.case import prepare_case
+    from bronchopt.dataset.writer import make_dataset
+    from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
+    from bronchopt.models.pose_mlp import PoseMLPConfig
+    from bronchopt.models.pose_net import PoseNetConfig
+    from bronchopt.train.depth import DepthTaskConfig, train_depth
+    from bronchopt.train.encoder import EncoderTaskConfig, train_encoder
+    from bronchopt.train.loop import TrainConfig
+    from bronchopt.train.offsetnet import OffsetTaskConfig, train_offsetnet
+    from bronchopt.train.pose import PoseTaskConfig, train_pose
+
+    if len(preset.seeds) < 2:
+        raise InputError("train all needs at least two phantom seeds (the last one validates).")
+    out = Path(out)
+    fileio.ensure_writable_dir(out)
+    summary_path = out / "train_all.json"
+    summary = fileio_read(summary_path) or {"format": "bronchopt-train-all/1", "stages": {}}
+    summary["preset"] = asdict(preset)
+    stages = summary["stages"]
+    camera = DEFAULT_CAMERA.resized(preset.image_size, preset.image_size)
+    phantom_config = PhantomConfig() if preset.generations is None else PhantomConfig(generations=preset.generations)
+
+    # 1. phantoms, cases, datasets
+    t0 = time.perf_counter()
+    data = []
+    for i, seed in enumerate(preset.seeds):
+        name = f"p{seed}"
+        case, ds = out / "cases" / name, out / "data" / name
+        if not (case / "case.json").is_file():
+            log(f"[train all] phantom {seed}: generate and prepare")
+            nifti, _ = write_phantom(generate_phantom(seed, phantom_config), out / "phantoms" / f"{name}.nii.gz")
+            prepare_case(nifti, case, log=lambda _: None)
+        if not (ds / "dataset.json").is_file():
+            log(f"[train all] phantom {seed}: train-mode dataset")
+            last = i == len(preset.seeds) - 1
+            make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
+                         pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
+                         resume=ds.exists(), progress=progress)
+        data.append(ds)
+    train_data, val_data = data[:-1], data[-1:]
+    stages.setdefault("data", {"seconds": round(time.perf_counter() - t0, 1)})
+
+    def cfg(task: str, **kw) -> TrainConfig:
+        return TrainConfig(epochs=preset.epochs[task], batch_size=preset.batch[task], lr=preset.lr[task],
+                           threads=threads, **kw)
+
+    runs = out / "runs"
+    enc_config = EncoderConfig.preset(preset.encoder_preset)
+    # 2. depth network
+    _stage(stages, "depth", runs / "depth" / "depth_net.pt",
+           lambda: train_depth(train_data, runs / "depth", val=val_data, train_config=cfg("depth"),
+                               task_config=DepthTaskConfig(net=replace(DepthTaskConfig().net, size=preset.size)),
+                               resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress), log)
+    # 3. encoder (InfoNCE), and its untuned twin
+    _stage(stages, "encoder", runs / "encoder" / "encoder.pt",
+           lambda: train_encoder(train_data, runs / "encoder", val=val_data, train_config=cfg("encoder"),
+                                 task_config=EncoderTaskConfig(encoder=enc_config, size=preset.size),
+                                 init=dinov3, resume=(runs / "encoder" / "checkpoint.pt").is_file(),
+                                 progress=progress), log)
+
+    def untuned() -> None:
+        torch.manual_seed(0)
+        save_encoder(BronchoEncoder(enc_config), out / "encoder_untuned.pt",
+                     meta={"note": "seeded random initialisation (torch.manual_seed(0)), not trained"})
+
+    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", untuned, log)
+    # 4. OffsetNet
+    _stage(stages, "offsetnet", runs / "offsetnet" / "offsetnet.pt",
+           lambda: train_offsetnet(train_data, runs / "offsetnet", val=val_data, train_config=cfg("offsetnet"),
+                                   task_config=OffsetTaskConfig(size=preset.size),
+                                   resume=(runs / "offsetnet" / "checkpoint.pt").is_file(), progress=progress), log)
+    # 5. pose heads on each encoder
+    net = PoseNetConfig.preset(preset.pose_preset, feature_dim=enc_config.dim)
+    grid = preset.size // enc_config.patch_size
+    mlp = PoseMLPConfig.preset(preset.pose_preset, feature_dim=enc_config.dim, grid=grid)
+    for run_name, encoder, head in (("pose", runs / "encoder" / "encoder.pt", "poseopt"),
+                                    ("pose_mlp", runs / "encoder" / "encoder.pt", "mlp"),
+                                    ("pose_untuned", out / "encoder_untuned.pt", "poseopt"),
+                                    ("pose_mlp_untuned", out / "encoder_untuned.pt", "mlp")):
+        task = PoseTaskConfig(head=head, net=net, mlp=mlp, size=preset.size,
+                              max_pairs_per_case=preset.max_pose_pairs_per_case)
+        key = "pose" if head == "poseopt" else "mlp"
+        _stage(stages, run_name, runs / run_name / "pose_net.pt",
+               lambda run_name=run_name, encoder=encoder, task=task, key=key: train_pose(
+                   train_data, runs / run_name, encoder, val=val_data, train_config=cfg(key), task_config=task,
+                   resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress), log)
+        fileio.write_json(summary_path, summary)
+
+    # 6. the exports under their shipped names
+    weights = out / "weights"
+    weights.mkdir(exist_ok=True)
+    for src, name in SHIPPED_NAMES.items():
+        shutil.copyfile(out / src, weights / name)
+    summary["weights"] = {name: (weights / name).stat().st_size for name in SHIPPED_NAMES.values()}
+    summary["weights_bytes"] = sum(summary["weights"].values())
+    summary["train_seconds"] = round(sum(s.get("seconds", 0.0) for s in stages.values()), 1)
+    if ship:
+        from bronchopt.register.pipeline import WEIGHTS
+
+        for name in SHIPPED_NAMES.values():
+            shutil.copyfile(weights / name, WEIGHTS / name)
+        summary["shipped_to"] = str(WEIGHTS)
+    fileio.write_json(summary_path, summary)
+    return summary
+
+
+def fileio_read(path: Path) -> dict | None:
+    """train_all.json's content if it exists (to continue a run), else None."""
+    import json
+
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        raise InputError(f"{path}: not a train-all summary (remove it to start over).") from None
+
+
+# --- command line ----------------------------------------------------------------------------------
+
+def add_train_all_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `all` on the subparsers of `bronchopt train`."""
+    p = subparsers.add_parser("all", help="make phantom data and train every network (depth, encoder, OffsetNet, "
+                                          "pose heads)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder (continued if it exists)")
+    p.add_argument("--preset", choices=tuple(TRAIN_ALL_PRESETS), default="cpu", help="default cpu")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads per task (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="processes rendering the datasets (default 2)")
+    p.add_argument("--dinov3", type=Path, metavar="FILE",
+                   help="official DINOv3 ViT-S/16 checkpoint to start the encoder from (preset paper)")
+    p.add_argument("--ship", action="store_true", help="also copy the weights into bronchopt/weights/")
+    p.set_defaults(func=run_train_all)
+    return p
+
+
+def run_train_all(args: argparse.Namespace) -> None:
+    if args.threads < 1 or args.workers < 1:
+        raise InputError("--threads and --workers must be at least 1.")
+    s = train_all(args.out, TRAIN_ALL_PRESETS[args.preset], threads=args.threads, workers=args.workers,
+                  dinov3=args.dinov3, ship=args.ship)
+    mb = s["weights_bytes"] / 2 ** 20
+    where = s.get("shipped_to", Path(args.out) / "weights")
+    print(f"trained every network in {s['train_seconds'] / 60:.1f} min; {mb:.1f} MB of weights -> {where} "
+          f"(per-stage times in {Path(args.out) / 'train_all.json'})")

@@ -1,0 +1,111 @@
+"""The nested BronchOpt pipeline with random weights on a tiny phantom benchmark: the loop's structure
+(k rounds of i head steps, then the refiner), the ablation switches, the paper preset end to end, and
+the shipped methods' registration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.dataset.writer import make_dataset
+from bronchopt.geometry.camera import DEFAULT_CAMERA
+from bronchopt.models.encoder import BronchoEncoder, EncoderConfig
+from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
+from bronchopt.models.pose_net import PoseNet, PoseNetConfig
+from bronchopt.register.base import Frame, available_methods, check_result
+from bronchopt.register.pipeline import BronchOptPipeline, PipelineConfig
+from bronchopt.register.refiner import RefinerConfig
+from tests.register.test_diffrend import shading_depth
+
+torch.set_num_threads(1)
+
+ENC = EncoderConfig(patch_size=8, dim=32, depth=1, heads=2)
+FAST_REFINER = RefinerConfig(start_angles_rad=(), keep_starts=0, sizes=(24, 48), steps=(2, 1))
+
+
+@pytest.fixture(scope="module")
+def bench(small_case_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline_bench") / "bench"
+    make_dataset([small_case_dir], out, mode="benchmark", seed=3, workers=1, progress=False, pairs_per_case=3,
+                 camera=DEFAULT_CAMERA.resized(64, 64))
+    return load_dataset(out)
+
+
+def _frames(ds):
+    case = next(iter(ds.cases.values()))
+    for pair in ds.pairs():
+        yield Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id)), case, pair
+
+
+def _random(head_kind: str, seed: int = 0):
+    torch.manual_seed(seed)
+    enc = BronchoEncoder(ENC)
+    if head_kind == "mlp":
+        head = PoseMLP(PoseMLPConfig(feature_dim=32, grid=4, hidden=32))
+    else:
+        head = PoseNet(PoseNetConfig(feature_dim=32, dim=32, heads=2, fuser_layers=1, head_layers=1))
+    with torch.no_grad():  # visible updates, so that every round moves the pose
+        head.delta_head.weight.normal_(std=0.05)
+    return enc, head
+
+
+@pytest.mark.parametrize("head_kind,refine", [("poseopt", True), ("poseopt", False), ("mlp", True)])
+def test_the_loop_keeps_every_pose_and_the_timings(bench, head_kind, refine):
+    enc, head = _random(head_kind)
+    config = PipelineConfig(outer=2, refine=refine, refiner=FAST_REFINER)
+    pipe = BronchOptPipeline(enc, head, 32, config, estimator=shading_depth)
+    frame, case, pair = next(_frames(bench))
+    res = check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt")
+    np.testing.assert_allclose(res.trajectory[0], pair.T_init, atol=1e-12)
+    np.testing.assert_allclose(res.trajectory[-1], res.pose)
+    steps = head.config.steps
+    if refine:
+        assert len(res.trajectory) > 1 + 2 * steps
+        assert res.timings["refine_s"] > 0 and res.timings["depth_s"] > 0
+    else:
+        assert len(res.trajectory) == 1 + 2 * steps
+        assert res.timings["refine_s"] == 0 and res.timings["depth_s"] == 0
+    assert res.timings["render_s"] > 0 and res.timings["pose_s"] > 0 and res.timings["encode_frame_s"] > 0
+    assert not np.allclose(res.pose, pair.T_init, atol=1e-4)
+
+
+def test_without_refiner_the_pipeline_is_the_head_loop_from_each_rendered_pose(bench):
+    """Two outer rounds of i steps equal one head loop of i steps, re-rendered, then another."""
+    enc, head = _random("poseopt", seed=1)
+    frame, case, pair = next(_frames(bench))
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(outer=2, refine=False))
+    res = pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
+    one = BronchOptPipeline(enc, head, 32, PipelineConfig(outer=1, refine=False))
+    a = one.register(frame, case.anatomy(), pair.T_init, case.camera)
+    b = one.register(frame, case.anatomy(), a.pose, case.camera)
+    np.testing.assert_allclose(res.pose, b.pose, atol=1e-9)
+
+
+def test_paper_preset_runs_end_to_end_with_random_weights(bench):
+    torch.manual_seed(0)
+    enc = BronchoEncoder(EncoderConfig.preset("vits16"))
+    head = PoseNet(PoseNetConfig.preset("paper"))
+    config = PipelineConfig.paper(refiner=RefinerConfig.paper(outer=1, sizes=(64,)))
+    assert config.outer == 3 and config.pose_steps == 3 and config.refiner.steps == (3,)
+    pipe = BronchOptPipeline(enc, head, 224, config, estimator=shading_depth)
+    frame, case, pair = next(_frames(bench))
+    res = check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt-paper")
+    # 1 initial + 3 rounds x (3 head steps + 3 refiner steps)
+    assert len(res.trajectory) >= 1 + 3 * 3
+
+
+def test_bad_settings_are_errors():
+    enc, head = _random("poseopt")
+    with pytest.raises(ValueError, match="patch size"):
+        BronchOptPipeline(enc, head, 30)
+    with pytest.raises(ValueError):
+        PipelineConfig(outer=0)
+
+
+def test_every_table_3_method_is_registered():
+    names = set(available_methods())
+    assert {"bronchopt", "bronchopt-no-diffrend", "bronchopt-mlp-diffrend", "bronchopt-mlp", "bronchopt-untuned",
+            "bronchopt-untuned-no-diffrend", "bronchopt-untuned-mlp-diffrend", "bronchopt-untuned-mlp",
+            "offsetnet"} <= names

@@ -1,0 +1,54 @@
+"""`bronchopt train all --preset tiny`: phantoms -> datasets -> every network, exports under the shipped
+names that the pipeline loads, and a second call that skips every finished stage."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bronchopt.cli import main
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.register.base import Frame, check_result
+from bronchopt.train.all import SHIPPED_NAMES, TRAIN_ALL_PRESETS, train_all
+
+
+@pytest.mark.slow
+def test_tiny_train_all_makes_every_network_and_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "all", "--preset", "tiny", "--out", str(out), "--threads", "1", "--workers", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "trained every network" in printed
+    summary = json.loads((out / "train_all.json").read_text())
+    assert set(summary["weights"]) == set(SHIPPED_NAMES.values())
+    assert all(size > 0 for size in summary["weights"].values())
+    for stage in ("depth", "encoder", "offsetnet", "pose", "pose_mlp", "pose_untuned", "pose_mlp_untuned"):
+        assert summary["stages"][stage]["seconds"] > 0
+        assert (out / "runs" / stage / "loss.png").is_file()
+    assert (out / "encoder_untuned.pt").is_file()
+    # the validation phantom is the last seed, never in the training data
+    cfg = json.loads((out / "runs" / "pose" / "config.json").read_text())
+    assert [c for d in cfg["data"] for c in d["cases"]] == ["p0"] and cfg["val"][0]["cases"] == ["p1"]
+
+    # the exports drive the pipeline and OffsetNet as shipped weights would
+    from bronchopt.models.offsetnet import load_offsetnet
+    from bronchopt.register.offsetnet import OffsetNetMethod
+    from bronchopt.register.pipeline import shipped_pipeline
+
+    ds = load_dataset(out / "data" / "p1")
+    case = next(iter(ds.cases.values()))
+    pair = case.pairs[0]
+    frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
+    for encoder in ("tuned", "untuned"):
+        for head in ("poseopt", "mlp"):
+            pipe = shipped_pipeline(encoder, head, refine=False, weights=out / "weights")
+            res = check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt")
+            assert np.isfinite(res.pose).all()
+    method = OffsetNetMethod(load_offsetnet(out / "weights" / "offsetnet.pt"))
+    check_result(method.register(frame, case.anatomy(), pair.T_init, case.camera), "offsetnet")
+
+    # a second run skips every finished stage
+    again = train_all(out, TRAIN_ALL_PRESETS["tiny"], threads=1, workers=1, progress=False, log=lambda _: None)
+    assert again["stages"]["pose"] == summary["stages"]["pose"]
+    assert again["weights"] == summary["weights"]
