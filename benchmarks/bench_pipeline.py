@@ -55,7 +55,7 @@ STAGES = ("encode_frame_s", "depth_s", "render_s", "encode_depth_s", "pose_s", "
 def latency_section(bench: Path, n: int) -> list[str]:
     ds = load_dataset(bench)
     pairs = spread_evenly(ds.pairs(), n)
-    lines = [f"(a) latency per frame ({n} phantom pairs of {bench}, median; first frame of a case excluded)"]
+    lines = [f"(a) latency per frame ({n} phantom pairs of {bench}, median; per-case setup excluded)"]
     threads0 = torch.get_num_threads()
     shares = None
     for threads in (2, 1):
@@ -70,20 +70,21 @@ def latency_section(bench: Path, n: int) -> list[str]:
                 res = method.register(frame, case.anatomy(), p.T_init, case.camera)
                 if k == 0:
                     continue  # builds the per-case state and loads the weights
-                walls.append(time.perf_counter() - t0)
+                # the first frame of each further case also builds its state (setup_s): not per-frame work
+                walls.append(time.perf_counter() - t0 - res.timings.get("setup_s", 0.0))
                 for s in STAGES:
                     stage[s].append(res.timings.get(s, 0.0))
             ms = 1e3 * float(np.median(walls))
             verdict = ("met" if ms <= TARGET_MS else "MISSED") if name == "bronchopt" else ""
             lines.append(f"    {name:<24} {threads} thread(s): {ms:7.1f} ms  {verdict}")
             if name == "bronchopt" and threads == 2:
-                total = float(np.sum(walls))
-                shares = {s: float(np.sum(v)) / total for s, v in stage.items()}
+                shares = {s: float(np.median(v)) for s, v in stage.items()}
+                shares["wall"] = float(np.median(walls))
     torch.set_num_threads(threads0)
     if shares:
-        lines.append("    bronchopt stage shares (2 threads): " + ", ".join(
-            f"{s[:-2]} {100 * v:.0f} %" for s, v in shares.items()) +
-            f", rest {100 * (1 - sum(shares.values())):.0f} %")
+        wall = shares.pop("wall")
+        lines.append("    bronchopt stages (2 threads, median ms and share of the median frame): " + ", ".join(
+            f"{s[:-2]} {1e3 * v:.0f} ms ({100 * v / wall:.0f} %)" for s, v in shares.items()))
     return lines
 
 
@@ -121,20 +122,27 @@ def _table(summaries: dict, methods: list[str], level: str, subset: str = "all_p
         a = s[subset]
         paper = PAPER.get(m)
         ptxt = f"   paper {paper[0]:.2f} / {paper[1]:.2f} / {paper[2]:.1f} %" if paper and level == "all" else ""
-        lines.append(f"      {m:<32}{s['n']:>5}{a['trans_err_mm']['mean']:>9.2f}{a['rot_err_rad']['mean']:>9.3f}"
+        n = s["n"] if subset == "all_pairs" else int(round(s["n"] * s["in_lumen_rate"]))
+        lines.append(f"      {m:<32}{n:>5}{a['trans_err_mm']['mean']:>9.2f}{a['rot_err_rad']['mean']:>9.3f}"
                      f"{100 * s['in_lumen_rate']:>8.1f}%{s['acc_2mm_0.1rad']:>7.2f}{a['ms']['median']:>9.1f}{ptxt}")
     return lines
 
 
 def evaluate_section(label: str, bench: Path, results: Path, methods: list[str], workers: int,
-                     compare_md: Path | None) -> tuple[list[str], dict]:
+                     compare_md: Path | None, max_pairs: int | None = None, reuse: bool = False
+                     ) -> tuple[list[str], dict]:
     from bronchopt.cli import main as cli
     from bronchopt.eval.harness import evaluate
+    from bronchopt.eval.report import load_summary
 
     summaries, walls = {}, {}
     for m in methods:
+        if reuse and (results / m / "summary.json").is_file():  # an earlier `evaluate` of the same method
+            summaries[m] = load_summary(results / m)
+            continue
         t0 = time.perf_counter()
-        summaries[m] = evaluate(bench, m, results / m, workers=workers, progress=False, figures=0)
+        summaries[m] = evaluate(bench, m, results / m, workers=workers, progress=False, figures=0,
+                                max_pairs=max_pairs)
         walls[m] = time.perf_counter() - t0
     if compare_md is not None:
         cli(["evaluate", "--compare", *[str(results / m) for m in methods], "--out", str(compare_md)])
@@ -147,6 +155,37 @@ def evaluate_section(label: str, bench: Path, results: Path, methods: list[str],
     lines += ["    Table 3, in-lumen pairs", head] + _table(summaries, ["init", *TABLE3], "all", "in_lumen_pairs")
     lines.append("    evaluate wall time: " + ", ".join(f"{m} {w:.0f} s" for m, w in walls.items()))
     return lines, summaries
+
+
+def settings_section(bench: Path, results: Path, max_pairs: int, reuse: bool = False) -> list[str]:
+    """(c2) the nested loop's settings on the held-out phantoms (in-process, one worker)."""
+    from bronchopt.eval.harness import evaluate
+    from bronchopt.register.base import register_method
+    from bronchopt.register.pipeline import shipped_pipeline
+    from bronchopt.register.refiner import RefinerConfig
+
+    three = RefinerConfig(start_angles_rad=(), keep_starts=0, sizes=(32, 64), steps=(2, 1))  # j = 3 LM steps
+    variants = {  # label -> (method name, pipeline settings)
+        "k=1, refiner 3 LM steps": ("pipeline-k1", dict(outer=1, refiner=three)),
+        "k=2, refiner 3 LM steps": ("pipeline-k2", dict(outer=2, refiner=three)),
+        "k=3, refiner 3 LM steps": ("pipeline-k3", dict(outer=3, refiner=three)),
+        "k=3, refiner diffrend-best": ("pipeline-k3-best-refiner", dict(outer=3, refiner=RefinerConfig())),
+        "k=1, refiner diffrend-best (default)": ("pipeline-k1-best-refiner", dict(outer=1, refiner=RefinerConfig())),
+    }
+    lines = [f"(c2) pipeline settings on the held-out phantoms ({max_pairs} pairs, 1 worker): all pairs",
+             f"      {'setting':<32}{'trans mm':>9}{'rot rad':>9}{'in lumen':>9}{'acc2':>7}{'ms/pair':>9}"]
+    for label, (name, kw) in variants.items():
+        register_method(name, lambda kw=kw: shipped_pipeline("tuned", "poseopt", True, **kw))
+        if reuse and (results / name / "summary.json").is_file():
+            from bronchopt.eval.report import load_summary
+
+            s = load_summary(results / name)
+        else:
+            s = evaluate(bench, name, results / name, workers=1, progress=False, figures=0, max_pairs=max_pairs)
+        a, lv = s["levels"]["all"]["all_pairs"], s["levels"]["all"]
+        lines.append(f"      {label:<32}{a['trans_err_mm']['mean']:>9.2f}{a['rot_err_rad']['mean']:>9.3f}"
+                     f"{100 * lv['in_lumen_rate']:>8.1f}%{lv['acc_2mm_0.1rad']:>7.2f}{a['ms']['median']:>9.1f}")
+    return lines
 
 
 def targets(summaries: dict) -> list[str]:
@@ -176,9 +215,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=REPO / "out" / "pipeline")
     parser.add_argument("--compare", type=Path, default=REPO / "benchmarks" / "results" / "pipeline_compare.md")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--phantom-pairs", type=int, default=60, help="pairs of the phantom benchmark for (c)")
+    parser.add_argument("--phantom-methods", action="store_true",
+                        help="also evaluate every method on the phantoms (c); default: only the settings (c2)")
     parser.add_argument("--skip-latency", action="store_true")
     parser.add_argument("--skip-phantoms", action="store_true")
     parser.add_argument("--skip-atm", action="store_true")
+    parser.add_argument("--reuse", action="store_true",
+                        help="take the summaries already in --results instead of evaluating those methods again")
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "pipeline.txt")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -188,12 +232,15 @@ def main(argv: list[str] | None = None) -> int:
         lines += latency_section(args.phantom_bench, args.latency_pairs) + [""]
     lines += training_section(args.train_run) + [""]
     if not args.skip_phantoms:
-        sec, _ = evaluate_section("(c) held-out phantoms", args.phantom_bench, args.results / "phantoms", methods,
-                                  args.workers, None)
-        lines += sec + [""]
+        if args.phantom_methods:
+            sec, _ = evaluate_section("(c) held-out phantoms", args.phantom_bench, args.results / "phantoms",
+                                      methods, args.workers, None, args.phantom_pairs, reuse=args.reuse)
+            lines += sec + [""]
+        lines += settings_section(args.phantom_bench, args.results / "settings", args.phantom_pairs,
+                                  args.reuse) + [""]
     if not args.skip_atm:
         sec, summaries = evaluate_section("(d) ATM_001", args.atm_bench, args.results / "atm", methods, args.workers,
-                                          args.compare)
+                                          args.compare, reuse=args.reuse)
         lines += sec + targets(summaries) + [f"    comparison table: {args.compare}"]
     write_results("\n".join(lines) + "\n", args.output)
     return 0

@@ -31,7 +31,7 @@ from bronchopt.render.raycast import Raycaster
 
 
 # Methods the demo evaluates, in table order; later capabilities add theirs.
-DEMO_METHODS = ("init", "diffrend", "diffrend-best")
+DEMO_METHODS = ("init", "offsetnet", "diffrend", "diffrend-best", "bronchopt")
 # Pairs in the demo benchmark (spread evenly over the tree), so the demo stays near three minutes.
 DEMO_PAIRS = 150
 
@@ -138,7 +138,10 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     print(f"Done in {time.perf_counter() - t0:.0f} s. The demo grew a synthetic patient's airway tree, "
           f"turned it into a navigable case, flew a virtual bronchoscope down its main path, rendered a "
           f"benchmark of {sum(counts.get(k, 0) for k in ('easy', 'medium', 'hard'))} perturbed poses on it "
-          f"and scored {', '.join(DEMO_METHODS)} (`init` = no correction: the error to beat; `diffrend` = the paper's differentiable-rendering refiner on depth estimated from the frame; `diffrend-best` = our refiner settings).")
+          f"and scored {', '.join(DEMO_METHODS)} (`init` = no correction: the error to beat; `offsetnet` = "
+          f"the one-shot CNN baseline; `diffrend` = the paper's differentiable-rendering refiner on depth "
+          f"estimated from the frame; `diffrend-best` = our refiner settings; `bronchopt` = the full pipeline: "
+          f"encoder + PoseOpt, then the refiner, with the shipped weights trained on other phantoms).")
     print(f"  contact sheet (RGB | depth | normals per view): {sheet}")
     print(f"  benchmark dataset: {bench}   prepared case: {case_dir}   phantom: {nifti}")
     for method, r in results.items():

@@ -29,9 +29,11 @@ an official checkpoint on disk, load it (`models.encoder.load_dinov3`), save it 
 (`save_encoder`) and train a head on it with `bronchopt train pose --encoder FILE` for the paper's row.
 
 Each pose head is trained for its own encoder; the shipped weights are in `bronchopt/weights/`
-(`bronchopt train all`). The refiner inside the loop runs from the network's pose, so it needs no
-multi-start: `PIPELINE_REFINER` is one start of Levenberg-Marquardt on log-depth, 3 steps (the paper's
-j) at 32 px then 64 px.
+(`bronchopt train all`). Defaults, chosen on held-out procedural phantoms (`benchmarks/bench_pipeline.py`
+(c2)): one outer round (k = 1) and the `diffrend-best` refiner. With the shipped CPU-trained heads,
+more rounds made the translation worse (k = 1, 2, 3 with a 3-step refiner: 2.28, 4.36, 6.47 mm on
+60 phantom pairs): re-rendered at an already refined pose, the head keeps stepping instead of
+standing still. The paper's loop (k = i = j = 3) is `PipelineConfig.paper()`.
 
 `RegistrationResult.timings` (seconds): `setup_s` (per-case state, first frame of a case),
 `encode_frame_s`, `depth_s` (the estimate), `render_s` (depth at each round's pose), `encode_depth_s`,
@@ -57,11 +59,9 @@ from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.diffrend import DepthEstimator, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig
 
-__all__ = ["PipelineConfig", "PIPELINE_REFINER", "BronchOptPipeline", "WEIGHTS", "shipped_pipeline"]
+__all__ = ["PipelineConfig", "BronchOptPipeline", "WEIGHTS", "shipped_pipeline"]
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
-
-PIPELINE_REFINER = RefinerConfig(start_angles_rad=(), keep_starts=0, sizes=(32, 64), steps=(2, 1))
 
 
 @dataclass(frozen=True)
@@ -69,17 +69,17 @@ class PipelineConfig:
     """The nested loop's settings.
 
     Attributes:
-        outer: rounds k of (pose network -> refiner); paper 3.
+        outer: rounds k of (pose network -> refiner); paper 3, default 1 (see the module docstring).
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
         refiner: the refiner's settings (j = its steps).
         depth: what the refiner aligns to: the `estimate` from the frame, or the `oracle` true depth.
     """
 
-    outer: int = 3
+    outer: int = 1
     pose_steps: int | None = None
     refine: bool = True
-    refiner: RefinerConfig = field(default_factory=lambda: PIPELINE_REFINER)
+    refiner: RefinerConfig = field(default_factory=RefinerConfig)
     depth: Literal["estimate", "oracle"] = "estimate"
 
     def __post_init__(self) -> None:

@@ -68,7 +68,7 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch(pairs, head):
         opt.zero_grad()
         out.loss.backward()
         opt.step()
-    last = float(task.loss(net, batch, None).loss)
+    last = float(task.loss(net, batch, None).loss.detach())
     assert torch.isfinite(torch.tensor(last)) and last < 0.9 * first
     assert set(out.metrics) >= {"trans_mm", "rot_rad", "render"}
 
