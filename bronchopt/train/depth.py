@@ -43,6 +43,7 @@ from bronchopt import fileio
 from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.models.depth_net import DepthNet, DepthNetConfig, resize_rgb, save_depth_net
+from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 
@@ -307,26 +308,13 @@ def train_depth(
 
 def add_train_depth_parser(subparsers) -> argparse.ArgumentParser:
     """Register `depth` on the subparsers of `bronchopt train`."""
-    d = TrainConfig()
     p = subparsers.add_parser("depth", help="monocular relative-depth network (scale-invariant loss)",
                               description="Train the depth estimator on phantom datasets; writes RUN_DIR with "
                                           "checkpoint.pt (resumable), config.json, loss.png and depth_net.pt.")
-    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
-                   help="training dataset folder(s) from `bronchopt make-dataset` (phantoms only)")
-    p.add_argument("--val", type=Path, nargs="+", metavar="DIR",
-                   help="validation dataset folder(s) (default: the last case of the data is held out)")
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder to write (new or empty)")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS,
-                   help=f"passes over the training views (default {DEFAULT_EPOCHS})")
-    p.add_argument("--batch", type=int, default=d.batch_size, help=f"views per step (default {d.batch_size})")
-    p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
+    add_data_arguments(p)
+    add_loop_arguments(p, TrainConfig(epochs=DEFAULT_EPOCHS), "views")
     p.add_argument("--size", type=int, default=DepthNetConfig().size,
                    help=f"side the network works at, a multiple of 32 (default {DepthNetConfig().size})")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of weights, batch order, augmentation (default {d.seed})")
-    p.add_argument("--threads", type=int, default=d.threads, help=f"torch CPU threads (default {d.threads})")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device, help="default auto")
-    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
     p.set_defaults(func=run_train_depth)
     return p
 
@@ -336,8 +324,7 @@ def run_train_depth(args: argparse.Namespace) -> None:
         net = DepthNetConfig(size=args.size)
     except ValueError as e:
         raise InputError(f"Bad --size: {e}.") from None
-    train_config = TrainConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                               threads=args.threads, device=args.device, amp=not args.no_amp)
+    train_config = loop_config(args)
     meta = train_depth(args.data, args.out, val=args.val, train_config=train_config,
                        task_config=DepthTaskConfig(net=net), resume=args.resume)
     best = meta["best"]

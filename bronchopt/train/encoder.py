@@ -72,6 +72,7 @@ from bronchopt.errors import InputError
 from bronchopt.models.encoder import (ENCODER_PRESETS, BronchoEncoder, EncoderConfig, depth_to_input, load_dinov3,
                                       load_encoder, rgb_to_input, save_encoder)
 from bronchopt.train import augment
+from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.depth import DepthViews
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
@@ -432,16 +433,13 @@ def train_encoder(
 
 def add_train_encoder_parser(subparsers) -> argparse.ArgumentParser:
     """Register `encoder` on the subparsers of `bronchopt train`."""
-    d, t = DEFAULT_TRAIN, EncoderTaskConfig()
+    t = EncoderTaskConfig()
     p = subparsers.add_parser("encoder", help="Broncho Encoder (InfoNCE between RGB and depth views of a pose)",
                               description="Train (or fine-tune) the Broncho Encoder on phantom datasets; writes "
                                           "RUN_DIR with checkpoint.pt (resumable), config.json, loss.png and "
                                           "encoder.pt.")
-    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
-                   help="training dataset folder(s) from `bronchopt make-dataset` (phantoms only)")
-    p.add_argument("--val", type=Path, nargs="+", metavar="DIR",
-                   help="validation dataset folder(s) (default: the last case of the data is held out)")
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder to write (new or empty)")
+    add_data_arguments(p)
+    add_loop_arguments(p, DEFAULT_TRAIN, "views")
     p.add_argument("--preset", choices=tuple(ENCODER_PRESETS), default="cpu",
                    help="encoder architecture: cpu (1.8 M parameters, patch 8) or vits16 (DINOv3 ViT-S/16) "
                         "(default cpu)")
@@ -452,17 +450,6 @@ def add_train_encoder_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"side the encoder sees, a multiple of the patch size (default {t.size})")
     p.add_argument("--temperature", type=float, default=t.temperature,
                    help=f"InfoNCE temperature (default {t.temperature})")
-    p.add_argument("--epochs", type=int, default=d.epochs, help=f"passes over the training views (default {d.epochs})")
-    p.add_argument("--batch", type=int, default=d.batch_size,
-                   help=f"poses per step, each other's negatives (default {d.batch_size})")
-    p.add_argument("--lr", type=float, default=d.lr,
-                   help=f"peak learning rate (default {d.lr}; the paper fine-tunes DINOv3 at 1e-4)")
-    p.add_argument("--seed", type=int, default=d.seed,
-                   help=f"seed of weights, batch order, augmentation (default {d.seed})")
-    p.add_argument("--threads", type=int, default=d.threads, help=f"torch CPU threads (default {d.threads})")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device, help="default auto")
-    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
     p.set_defaults(func=run_train_encoder)
     return p
 
@@ -470,9 +457,7 @@ def add_train_encoder_parser(subparsers) -> argparse.ArgumentParser:
 def run_train_encoder(args: argparse.Namespace) -> None:
     task_config = EncoderTaskConfig(encoder=EncoderConfig.preset(args.preset), size=args.size,
                                     temperature=args.temperature)
-    train_config = TrainConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                               threads=args.threads, device=args.device, amp=not args.no_amp,
-                               weight_decay=DEFAULT_TRAIN.weight_decay, warmup_steps=DEFAULT_TRAIN.warmup_steps)
+    train_config = loop_config(args, DEFAULT_TRAIN)
     meta = train_encoder(args.data, args.out, val=args.val, train_config=train_config, task_config=task_config,
                          init=args.init, resume=args.resume)
     best = meta["best"]

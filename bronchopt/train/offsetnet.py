@@ -52,6 +52,7 @@ from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
 from bronchopt.models.depth_net import resize_rgb
 from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, save_offsetnet
+from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
@@ -288,29 +289,16 @@ def train_offsetnet(
 
 def add_train_offsetnet_parser(subparsers) -> argparse.ArgumentParser:
     """Register `offsetnet` on the subparsers of `bronchopt train`."""
-    d = TrainConfig()
     p = subparsers.add_parser("offsetnet", help="OffsetNet baseline (one-shot pose offset regression)",
                               description="Train the OffsetNet baseline on train-mode phantom datasets; writes "
                                           "RUN_DIR with checkpoint.pt (resumable), config.json, loss.png and "
                                           "offsetnet.pt.")
-    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
-                   help="training dataset folder(s) from `bronchopt make-dataset --mode train` (phantoms only)")
-    p.add_argument("--val", type=Path, nargs="+", metavar="DIR",
-                   help="validation dataset folder(s) (default: the last case of the data is held out)")
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder to write (new or empty)")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS,
-                   help=f"passes over the training pairs (default {DEFAULT_EPOCHS})")
-    p.add_argument("--batch", type=int, default=DEFAULT_BATCH, help=f"pairs per step (default {DEFAULT_BATCH})")
-    p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
+    add_data_arguments(p)
+    add_loop_arguments(p, TrainConfig(epochs=DEFAULT_EPOCHS, batch_size=DEFAULT_BATCH), "pairs")
     p.add_argument("--size", type=int, default=DEFAULT_SIZE,
                    help=f"side the network works at, px (default {DEFAULT_SIZE})")
     p.add_argument("--view", choices=("depth", "rgb"), default="depth",
                    help="what the second branch sees at the initial pose (default depth)")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of weights, batch order, augmentation (default {d.seed})")
-    p.add_argument("--threads", type=int, default=d.threads, help=f"torch CPU threads (default {d.threads})")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device, help="default auto")
-    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
     p.set_defaults(func=run_train_offsetnet)
     return p
 
@@ -321,8 +309,7 @@ def run_train_offsetnet(args: argparse.Namespace) -> None:
         task = OffsetTaskConfig(net=OffsetNetConfig(view=args.view), size=args.size)
     except ValueError as e:
         raise InputError(f"Bad --size or --view: {e}.") from None
-    train_config = TrainConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                               threads=args.threads, device=args.device, amp=not args.no_amp)
+    train_config = loop_config(args)
     meta = train_offsetnet(args.data, args.out, val=args.val, train_config=train_config, task_config=task,
                            resume=args.resume)
     best = meta["best"]

@@ -50,6 +50,7 @@ from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig, save_pose_head
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
+from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
@@ -342,38 +343,25 @@ def train_pose(
 
 def add_train_pose_parser(subparsers) -> argparse.ArgumentParser:
     """Register `pose` on the subparsers of `bronchopt train`."""
-    d = TrainConfig()
     p = subparsers.add_parser("pose", help="pose-optimisation network (PoseOpt, or the MLP ablation) on a frozen "
                                            "encoder",
                               description="Train the pose network on train-mode phantom datasets with the pose "
                                           "and render losses; writes RUN_DIR with checkpoint.pt (resumable), "
                                           "config.json, loss.png and pose_net.pt.")
-    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
-                   help="training dataset folder(s) from `bronchopt make-dataset --mode train` (phantoms only)")
-    p.add_argument("--val", type=Path, nargs="+", metavar="DIR",
-                   help="validation dataset folder(s) (default: the last case of the data is held out)")
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder to write (new or empty)")
+    add_data_arguments(p)
+    add_loop_arguments(p, TrainConfig(epochs=DEFAULT_EPOCHS, lr=3e-4), "pairs")
     p.add_argument("--encoder", type=Path, metavar="FILE",
                    help="encoder.pt from `bronchopt train encoder` (default: a random, not fine-tuned encoder)")
     p.add_argument("--head", choices=("poseopt", "mlp"), default="poseopt", help="default poseopt")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"passes over the pairs (default {DEFAULT_EPOCHS})")
-    p.add_argument("--batch", type=int, default=d.batch_size, help=f"pairs per step (default {d.batch_size})")
-    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default 3e-4)")
     p.add_argument("--render-size", type=int, default=PoseTaskConfig().render_size,
                    help=f"side of the render-loss depth maps, 0 = no render term (default {PoseTaskConfig().render_size})")
     p.add_argument("--max-pairs-per-case", type=int, default=0, help="use at most this many pairs per case (0: all)")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of weights and batch order (default {d.seed})")
-    p.add_argument("--threads", type=int, default=d.threads, help=f"torch CPU threads (default {d.threads})")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device, help="default auto")
-    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
     p.set_defaults(func=run_train_pose)
     return p
 
 
 def run_train_pose(args: argparse.Namespace) -> None:
-    train_config = TrainConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                               threads=args.threads, device=args.device, amp=not args.no_amp)
+    train_config = loop_config(args)
     task = PoseTaskConfig(head=args.head, render_size=args.render_size, max_pairs_per_case=args.max_pairs_per_case)
     meta = train_pose(args.data, args.out, args.encoder, val=args.val, train_config=train_config, task_config=task,
                       resume=args.resume)
