@@ -14,7 +14,10 @@ SDF. Results (all written atomically, `summary.json` last):
     <out>/figures/           sample pairs (contours, depth-error maps) and error histograms
 
 Pairs run in a process pool (`workers`, see `bronchopt.parallel`); every worker builds its own method
-instance and Embree scenes.
+instance and Embree scenes. Methods run with one torch thread, in the pool's workers and in this process
+alike (restored afterwards): per-pair work is small, so more threads gain little, and next to other
+jobs on a small machine they oversubscribe it (a 2-thread training run beside an in-process
+evaluation on 2 threads slowed 15-fold). Timings are comparable between `workers = 1` and more.
 """
 
 from __future__ import annotations
@@ -143,12 +146,19 @@ def run_pairs(dataset: BenchmarkDataset, method_name: str, pairs: list[Pair], wo
     # The bar is closed (its line ended) before an error propagates, so the error prints on its own line.
     with tqdm(**bar) as progress_bar:
         if workers <= 1 or len(pairs) < 2 * workers:
-            scorer = _PairScorer(dataset, method_name)
-            results = []
-            for p in pairs:
-                results.append(scorer(p))
-                progress_bar.update(1)
-            return results
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                scorer = _PairScorer(dataset, method_name)
+                results = []
+                for p in pairs:
+                    results.append(scorer(p))
+                    progress_bar.update(1)
+                return results
+            finally:
+                torch.set_num_threads(threads)
         ctx = pool_context(preload=[__name__])
         chunk = max(1, min(32, len(pairs) // (8 * workers)))
         with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), method_name)) as pool:

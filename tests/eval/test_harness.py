@@ -112,6 +112,27 @@ def test_a_perfect_method_scores_perfectly(bench, tmp_path):
     assert s["acc_2mm_0.1rad"] == 1.0
 
 
+def test_in_process_methods_run_on_one_thread_and_the_setting_is_restored(bench, tmp_path):
+    import torch
+
+    seen = []
+
+    class Probe(_Truth):
+        def register(self, frame, case, T_init, camera):
+            seen.append(torch.get_num_threads())
+            return super().register(frame, case, T_init, camera)
+
+    register_method("thread-probe-for-test", lambda: Probe(bench))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate(bench, "thread-probe-for-test", tmp_path / "probe", workers=1, figures=0, progress=False)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_workers_give_the_same_metrics(bench, init_results, tmp_path):
     out, _ = init_results
     evaluate(bench, "init", tmp_path / "par", workers=2, figures=0, progress=False)
