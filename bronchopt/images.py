@@ -19,6 +19,11 @@ _PNG_COMPRESS = 1
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
+def rgb_to_tensor(rgb: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1] (a new, contiguous tensor)."""
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).to(torch.float32).div_(255.0).contiguous()
+
+
 def rgb_to_uint8(rgb: torch.Tensor | np.ndarray) -> np.ndarray:
     """(3, H, W) float in [0, 1] -> (H, W, 3) uint8."""
     a = rgb.detach().cpu().numpy() if isinstance(rgb, torch.Tensor) else np.asarray(rgb)

@@ -11,6 +11,7 @@ from torch.utils.data import Dataset
 
 from bronchopt.dataset.reader import BenchmarkDataset, Pair, load_dataset
 from bronchopt.dataset.sampling import LEVELS
+from bronchopt.images import rgb_to_tensor
 
 
 class TrainPairs(Dataset):
@@ -50,7 +51,7 @@ class TrainPairs(Dataset):
         pair = self.pairs[index]
         case = self.dataset.cases[pair.case]
         item = {
-            "rgb": _rgb(case.image(pair.frame_id)),
+            "rgb": rgb_to_tensor(case.image(pair.frame_id)),
             "depth": torch.from_numpy(case.depth(pair.frame_id))[None],
             "T_gt": torch.as_tensor(np.array(case.poses[pair.frame_id]), dtype=self.pose_dtype),
             "T_init": torch.as_tensor(np.array(pair.T_init), dtype=self.pose_dtype),
@@ -62,10 +63,6 @@ class TrainPairs(Dataset):
             "case": pair.case,
         }
         if self.with_init:
-            item["rgb_init"] = _rgb(case.init_image(pair.pair_id))
+            item["rgb_init"] = rgb_to_tensor(case.init_image(pair.pair_id))
             item["depth_init"] = torch.from_numpy(case.init_depth(pair.pair_id))[None]
         return item
-
-
-def _rgb(a: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(a).permute(2, 0, 1).to(torch.float32).div_(255.0).contiguous()

@@ -24,9 +24,13 @@ from torch import nn
 from bronchopt.errors import InputError
 from bronchopt.fileio import atomic_path
 
-__all__ = ["save_checkpoint", "load_checkpoint_file", "build_from_checkpoint", "parameter_count"]
+__all__ = ["WEIGHTS_DIR", "save_checkpoint", "read_torch_file", "load_checkpoint_file", "build_from_checkpoint",
+           "parameter_count"]
 
 M = TypeVar("M", bound=nn.Module)
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+"""Where the shipped weights live (`bronchopt/weights/`)."""
 
 
 def save_checkpoint(module: nn.Module, path: str | Path, fmt: str, config: dict, meta: dict | None = None,
@@ -39,6 +43,18 @@ def save_checkpoint(module: nn.Module, path: str | Path, fmt: str, config: dict,
         torch.save(payload, tmp)
 
 
+def read_torch_file(path: str | Path, what: str):
+    """`torch.load` of a local file with `weights_only=True` on the CPU; `what` names it in the
+    InputError raised when it is missing or unreadable ("depth-network checkpoint")."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what}.")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for a corrupt or foreign file
+        raise InputError(f"{path}: cannot read the {what} ({type(e).__name__}).") from None
+
+
 def load_checkpoint_file(path: str | Path, fmt: str, what: str, how: str) -> dict:
     """The payload of the `fmt` checkpoint at `path`, weights as float32.
 
@@ -49,12 +65,7 @@ def load_checkpoint_file(path: str | Path, fmt: str, what: str, how: str) -> dic
         InputError: missing file, unreadable file, or another format.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such {what} checkpoint.")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a corrupt or foreign file
-        raise InputError(f"{path}: cannot read the {what} checkpoint ({type(e).__name__}).") from None
+    payload = read_torch_file(path, f"{what} checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != fmt or "state_dict" not in payload:
         raise InputError(f"{path}: not a {fmt} checkpoint (write one with `{how}`).")
     payload["state_dict"] = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}

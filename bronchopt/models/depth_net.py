@@ -38,12 +38,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import check_keys
-from bronchopt.models.checkpoint import build_from_checkpoint, parameter_count, save_checkpoint
+from bronchopt.images import rgb_to_tensor
+from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
     "DepthEstimator",
@@ -54,12 +56,13 @@ __all__ = [
     "load_depth_estimator",
     "save_depth_net",
     "resize_rgb",
+    "resize_frame",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
     "CHECKPOINT_FORMAT",
 ]
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "depth_net.pt"
+SHIPPED_CHECKPOINT = WEIGHTS_DIR / "depth_net.pt"
 CHECKPOINT_FORMAT = "bronchopt-depth-net/1"
 
 
@@ -175,6 +178,12 @@ def resize_rgb(rgb: torch.Tensor, size: int) -> torch.Tensor:
     if tuple(rgb.shape[-2:]) == (size, size):
         return rgb
     return F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+def resize_frame(rgb: np.ndarray, size: int) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB -> (3, size, size) uint8: `resize_rgb`, rounded back to 8 bits. The one
+    resize of frames into the training caches (depth, pose, OffsetNet) and OffsetNet's inference."""
+    return (resize_rgb(rgb_to_tensor(rgb)[None], size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
 
 
 class DepthNetEstimator:

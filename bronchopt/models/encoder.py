@@ -34,8 +34,9 @@ the name mapping is in `dinov3_keys.py`.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -44,6 +45,7 @@ from torch import nn
 
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
+from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, read_torch_file, save_checkpoint
 from bronchopt.models.dinov3_keys import BIAS_MASK_SUFFIX, dinov3_key_map
 
 __all__ = [
@@ -56,6 +58,8 @@ __all__ = [
     "rgb_to_input",
     "depth_to_input",
     "load_dinov3",
+    "save_encoder",
+    "load_encoder",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
 ]
@@ -359,12 +363,7 @@ def load_dinov3(encoder: BronchoEncoder, path: str | Path) -> BronchoEncoder:
             entry, has an unexpected entry, an entry of the wrong shape, or an unexpected bias mask.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such DINOv3 checkpoint file.")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a corrupt or foreign file
-        raise InputError(f"{path}: cannot read the DINOv3 checkpoint ({type(e).__name__}).") from None
+    state = read_torch_file(path, "DINOv3 checkpoint file")
     if not isinstance(state, dict) or not all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
         raise InputError(f"{path}: not a DINOv3 backbone state dict (expected a flat mapping of names to tensors).")
 
@@ -407,18 +406,13 @@ def _first(names: list[str], n: int = 4) -> str:
 
 
 ENCODER_CHECKPOINT_FORMAT = "bronchopt-encoder/1"
-SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "weights" / "encoder.pt"
+SHIPPED_ENCODER = WEIGHTS_DIR / "encoder.pt"
 
 
 def save_encoder(encoder: BronchoEncoder, path: str | Path, meta: dict | None = None) -> None:
     """Write an inference checkpoint (`models/checkpoint.py`, format "bronchopt-encoder/1"): the
     architecture, the weights in float16, `meta`. The RoPE periods stay float32, since they are
     fixed numbers rather than learned weights and float16 would shift them by up to 5e-4."""
-    import copy
-    from dataclasses import asdict
-
-    from bronchopt.models.checkpoint import save_checkpoint
-
     export = copy.deepcopy(encoder).cpu().half()
     export.rope.periods = encoder.rope.periods.detach().float().cpu()
     save_checkpoint(export, path, ENCODER_CHECKPOINT_FORMAT, asdict(encoder.config), meta, half=False)
@@ -434,8 +428,6 @@ def load_encoder(path: str | Path | None = None) -> BronchoEncoder:
         InputError: the file is missing, unreadable, not an encoder checkpoint, or its weights do not
             fit its architecture.
     """
-    from bronchopt.models.checkpoint import build_from_checkpoint
-
     if path is None:
         if not SHIPPED_ENCODER.is_file():
             raise InputError(f"{SHIPPED_ENCODER}: no encoder is shipped yet; train one with `bronchopt train "

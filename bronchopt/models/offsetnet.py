@@ -26,7 +26,7 @@ from torch import nn
 
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
-from bronchopt.models.checkpoint import build_from_checkpoint, save_checkpoint
+from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
 from bronchopt.models.encoder import depth_to_input, rgb_to_input
 from bronchopt.models.pose_net import apply_update
 
@@ -142,7 +142,7 @@ class OffsetNet(nn.Module):
 __all__ += ["save_offsetnet", "load_offsetnet", "OFFSETNET_FORMAT", "SHIPPED_OFFSETNET"]
 
 OFFSETNET_FORMAT = "bronchopt-offsetnet/1"
-SHIPPED_OFFSETNET = Path(__file__).resolve().parents[1] / "weights" / "offsetnet.pt"
+SHIPPED_OFFSETNET = WEIGHTS_DIR / "offsetnet.pt"
 
 
 def save_offsetnet(net: OffsetNet, path: str | Path, meta: dict | None = None, half: bool = True) -> None:

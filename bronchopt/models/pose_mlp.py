@@ -26,9 +26,7 @@ from torch import nn
 
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
-from bronchopt.geometry.camera import Camera
-from bronchopt.models.encoder import BronchoEncoder
-from bronchopt.models.pose_net import (PoseIterations, PoseNetOutput, RenderDepthFn, iterate, iterate_features)
+from bronchopt.models.pose_net import IterativeHead, PoseNetOutput
 from bronchopt.models.warp import WarpConfig
 
 __all__ = ["PoseMLPConfig", "POSE_MLP_PRESETS", "PoseMLP"]
@@ -93,7 +91,7 @@ POSE_MLP_PRESETS: dict[str, PoseMLPConfig] = {
 }
 
 
-class PoseMLP(nn.Module):
+class PoseMLP(IterativeHead, nn.Module):
     """The MLP step network (see the module docstring); same interface as `PoseNet`."""
 
     def __init__(self, config: PoseMLPConfig = PoseMLPConfig()) -> None:
@@ -131,13 +129,3 @@ class PoseMLP(nn.Module):
         gain = self.scales.repeat_interleave(3).to(raw.dtype)
         conf = torch.ones(raw.shape[0], 2, dtype=raw.dtype, device=raw.device)
         return PoseNetOutput(delta=gain * raw, confidence=conf)
-
-    def iterate(self, encoder: BronchoEncoder, rgb: torch.Tensor, T_init: torch.Tensor,
-                render_depth_fn: RenderDepthFn, camera: Camera, steps: int | None = None) -> PoseIterations:
-        """The refinement loop with this network (`pose_net.iterate`)."""
-        return iterate(self, encoder, rgb, T_init, render_depth_fn, camera, steps)
-
-    def iterate_features(self, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
-                         camera: Camera, steps: int | None = None) -> PoseIterations:
-        """The loop from precomputed features (`pose_net.iterate_features`)."""
-        return iterate_features(self, F_I, F_d, depth, T_init, camera, steps)

@@ -46,6 +46,7 @@ from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import se3_exp
+from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
 from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
 from bronchopt.models.warp import WarpConfig, relative_pose, warp_features
 
@@ -61,6 +62,7 @@ __all__ = [
     "iterate",
     "iterate_features",
     "StepHead",
+    "IterativeHead",
     "RenderDepthFn",
 ]
 
@@ -228,7 +230,22 @@ class LoFTRLayer(nn.Module):
         return x + self.norm2(self.mlp(torch.cat([x, msg], dim=-1)))
 
 
-class PoseNet(nn.Module):
+class IterativeHead:
+    """The loop methods of a step network (`PoseNet`, `PoseMLP`): `iterate` and `iterate_features`
+    run the module-level functions with `self` as the head."""
+
+    def iterate(self, encoder: BronchoEncoder, rgb: torch.Tensor, T_init: torch.Tensor,
+                render_depth_fn: RenderDepthFn, camera: Camera, steps: int | None = None) -> PoseIterations:
+        """The refinement loop with this network (module-level `iterate`)."""
+        return iterate(self, encoder, rgb, T_init, render_depth_fn, camera, steps)
+
+    def iterate_features(self, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
+                         camera: Camera, steps: int | None = None) -> PoseIterations:
+        """The loop from precomputed features (module-level `iterate_features`)."""
+        return iterate_features(self, F_I, F_d, depth, T_init, camera, steps)
+
+
+class PoseNet(IterativeHead, nn.Module):
     """PoseOpt: one refinement step from feature maps (`forward`) and the loop over steps (`iterate`)."""
 
     def __init__(self, config: PoseNetConfig = PoseNetConfig()) -> None:
@@ -302,15 +319,6 @@ class PoseNet(nn.Module):
         gain = (self.scales * conf).repeat_interleave(3, dim=-1)  # (B, 6): [t, t, t, r, r, r]
         return PoseNetOutput(delta=gain * raw, confidence=conf)
 
-    def iterate(self, encoder: BronchoEncoder, rgb: torch.Tensor, T_init: torch.Tensor,
-                render_depth_fn: RenderDepthFn, camera: Camera, steps: int | None = None) -> PoseIterations:
-        """The refinement loop with this network (module-level `iterate`)."""
-        return iterate(self, encoder, rgb, T_init, render_depth_fn, camera, steps)
-
-    def iterate_features(self, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
-                         camera: Camera, steps: int | None = None) -> PoseIterations:
-        """The loop from precomputed features (module-level `iterate_features`)."""
-        return iterate_features(self, F_I, F_d, depth, T_init, camera, steps)
 
 
 class StepHead(Protocol):
@@ -408,12 +416,11 @@ def _render(fn: RenderDepthFn, T_world_cam: torch.Tensor, camera: Camera) -> tor
 # --- checkpoints -------------------------------------------------------------------------------------
 
 CHECKPOINT_FORMAT = "bronchopt-pose-net/1"
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "pose_net.pt"
+SHIPPED_CHECKPOINT = WEIGHTS_DIR / "pose_net.pt"
 
 
 def save_pose_head(net: nn.Module, path: str | Path, size: int, meta: dict | None = None) -> None:
     """Write a pose head (`PoseNet` or `PoseMLP`) with the frame side `size` it was trained at."""
-    from bronchopt.models.checkpoint import save_checkpoint
     from bronchopt.models.pose_mlp import PoseMLP
 
     head = "mlp" if isinstance(net, PoseMLP) else "poseopt"
@@ -427,7 +434,6 @@ def load_pose_head(path: str | Path | None = None) -> tuple[nn.Module, int]:
     Raises:
         InputError: missing or foreign file, or weights that do not fit.
     """
-    from bronchopt.models.checkpoint import build_from_checkpoint
     from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 
     def build(c: dict) -> nn.Module:

@@ -25,6 +25,7 @@ import torch
 
 from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
+from bronchopt.images import rgb_to_tensor
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.refiner import Refiner, RefinerConfig
 from bronchopt.render.diff import DepthRenderer
@@ -75,7 +76,7 @@ class DiffRendMethod:
             from bronchopt.models.depth_net import load_depth_estimator
 
             self._estimator = load_depth_estimator()
-        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].to(torch.float32) / 255.0
+        rgb = rgb_to_tensor(frame.rgb)[None]
         with torch.no_grad():
             d = self._estimator(rgb)[0].to(torch.float32)
         if d.shape != (camera.height, camera.width):

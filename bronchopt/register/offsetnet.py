@@ -3,7 +3,7 @@
 Per frame: render the view at the initial pose with the case's mesh at the network's side `S`
 (Embree ray cast at `camera.resized(S, S)`: the depth for a `view="depth"` network, the synthetic
 bronchoscope RGB of `render.appearance.Shader` for a `view="rgb"` one), resize the frame as in
-training (`train.offsetnet.resize_frame`), and apply the regressed offset once:
+training (`models.depth_net.resize_frame`), and apply the regressed offset once:
 
     pose = T_init exp(delta),   trajectory = [T_init, pose]
 
@@ -31,7 +31,8 @@ from bronchopt.models.offsetnet import OffsetNet, load_offsetnet
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.render.appearance import Shader
 from bronchopt.render.raycast import Raycaster
-from bronchopt.train.offsetnet import DEFAULT_SIZE, resize_frame
+from bronchopt.models.depth_net import resize_frame
+from bronchopt.train.offsetnet import DEFAULT_SIZE
 
 __all__ = ["OffsetNetMethod", "offsetnet"]
 

@@ -53,15 +53,15 @@ from torch import nn
 
 from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
+from bronchopt.models.checkpoint import WEIGHTS_DIR
+from bronchopt.images import rgb_to_tensor
 from bronchopt.models.depth_net import resize_rgb
 from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.diffrend import DepthEstimator, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig
 
-__all__ = ["PipelineConfig", "BronchOptPipeline", "WEIGHTS", "shipped_pipeline"]
-
-WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
+__all__ = ["PipelineConfig", "BronchOptPipeline", "shipped_pipeline"]
 
 
 @dataclass(frozen=True)
@@ -127,7 +127,7 @@ class BronchOptPipeline:
         raycaster = refiner.renderer.raycaster
         cam = camera.resized(self.size, self.size)
         t0 = time.perf_counter()
-        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].to(torch.float32) / 255.0
+        rgb = rgb_to_tensor(frame.rgb)[None]
         F_I = self.encoder(rgb_to_input(resize_rgb(rgb, self.size))).features
         t1 = time.perf_counter()
         timings["encode_frame_s"] = t1 - t0
@@ -147,14 +147,14 @@ class BronchOptPipeline:
             timings["encode_depth_s"] += time.perf_counter() - t
             t = time.perf_counter()
             it = self.head.iterate_features(F_I, F_d, depth, T, cam, steps=cfg.pose_steps)
-            T = it.pose.detach()
+            T = it.pose
             trajectory += [p[0].numpy().copy() for p in it.poses]
             timings["pose_s"] += time.perf_counter() - t
             if cfg.refine:
                 t = time.perf_counter()
                 res = refiner.refine(T[0], target, camera)
                 T = torch.from_numpy(res.pose)[None]
-                trajectory += [p for p in res.trajectory[1:]]
+                trajectory.extend(res.trajectory[1:])
                 timings["refine_s"] += time.perf_counter() - t
         pose = T[0].numpy().copy()
         if not np.array_equal(trajectory[-1], pose):
@@ -170,7 +170,7 @@ _HEADS = {("tuned", "poseopt"): "pose_net.pt", ("tuned", "mlp"): "pose_mlp.pt",
 
 
 def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Literal["poseopt", "mlp"] = "poseopt",
-                     refine: bool = True, weights: str | Path = WEIGHTS, **config) -> BronchOptPipeline:
+                     refine: bool = True, weights: str | Path = WEIGHTS_DIR, **config) -> BronchOptPipeline:
     """A pipeline from the weights in `weights` (default: the package's): the encoder `encoder.pt`
     (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it."""
     from bronchopt.models.encoder import load_encoder

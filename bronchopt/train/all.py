@@ -28,6 +28,7 @@ runs), `paper` (ViT-S/16 at 224 px, paper epochs; initialise from an official DI
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -139,7 +140,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     out = Path(out)
     fileio.ensure_writable_dir(out)
     summary_path = out / "train_all.json"
-    summary = fileio_read(summary_path) or {"format": "bronchopt-train-all/1", "stages": {}}
+    summary = _read_summary(summary_path) or {"format": "bronchopt-train-all/1", "stages": {}}
     summary["preset"] = asdict(preset)
     stages = summary["stages"]
     camera = DEFAULT_CAMERA.resized(preset.image_size, preset.image_size)
@@ -220,19 +221,17 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     summary["weights_bytes"] = sum(summary["weights"].values())
     summary["train_seconds"] = round(sum(s.get("seconds", 0.0) for s in stages.values()), 1)
     if ship:
-        from bronchopt.register.pipeline import WEIGHTS
+        from bronchopt.models.checkpoint import WEIGHTS_DIR
 
         for name in SHIPPED_NAMES.values():
-            shutil.copyfile(weights / name, WEIGHTS / name)
-        summary["shipped_to"] = str(WEIGHTS)
+            shutil.copyfile(weights / name, WEIGHTS_DIR / name)
+        summary["shipped_to"] = str(WEIGHTS_DIR)
     fileio.write_json(summary_path, summary)
     return summary
 
 
-def fileio_read(path: Path) -> dict | None:
+def _read_summary(path: Path) -> dict | None:
     """train_all.json's content if it exists (to continue a run), else None."""
-    import json
-
     if not path.is_file():
         return None
     try:

@@ -42,7 +42,7 @@ from torch.utils.data import Dataset
 from bronchopt import fileio
 from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
-from bronchopt.models.depth_net import DepthNet, DepthNetConfig, resize_rgb, save_depth_net
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, resize_frame, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
@@ -196,9 +196,7 @@ class DepthViews(Dataset):
         case = ds.cases[name]
         rgb = case.image(key) if kind == "frame" else case.init_image(key)
         depth = case.depth(key) if kind == "frame" else case.init_depth(key)
-        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
-        x = (resize_rgb(x, self.size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
-        return x, resize_depth(torch.from_numpy(depth), self.size).half()
+        return resize_frame(rgb, self.size), resize_depth(torch.from_numpy(depth), self.size).half()
 
     def __getitem__(self, index: int) -> dict:
         if index not in self._cache:

@@ -50,7 +50,7 @@ from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
-from bronchopt.models.depth_net import resize_rgb
+from bronchopt.models.depth_net import resize_frame
 from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, save_offsetnet
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
@@ -62,7 +62,6 @@ __all__ = [
     "OffsetTaskConfig",
     "OffsetPairs",
     "OffsetTask",
-    "resize_frame",
     "train_offsetnet",
     "add_train_offsetnet_parser",
     "run_train_offsetnet",
@@ -131,15 +130,6 @@ class OffsetTaskConfig:
 
 
 # --- data ------------------------------------------------------------------------------------------
-
-def resize_frame(rgb: np.ndarray, size: int) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB -> (3, size, size) uint8: bilinear with antialiasing (`resize_rgb`), rounded.
-
-    The one resize of frames for OffsetNet, in training (`OffsetPairs`) and at inference
-    (`register.offsetnet`)."""
-    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255.0
-    return (resize_rgb(x, size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
-
 
 class OffsetPairs(Dataset):
     """The pairs of some train-mode dataset folders, resized to `size`, cached in memory.

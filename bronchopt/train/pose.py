@@ -44,7 +44,7 @@ from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
-from bronchopt.models.depth_net import resize_rgb
+from bronchopt.models.depth_net import resize_frame
 from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, depth_to_input, load_encoder, rgb_to_input
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig, save_pose_head
@@ -166,8 +166,7 @@ class PoseFeaturePairs(Dataset):
             if key not in keys:
                 keys[key] = len(self.renderers)
                 self.renderers.append(DepthRenderer(Raycaster.from_mesh(case.anatomy().mesh, robust=False)))
-            x = torch.from_numpy(case.image(p.frame_id)).permute(2, 0, 1)[None].float() / 255.0
-            rgb[i] = (resize_rgb(x, size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
+            rgb[i] = resize_frame(case.image(p.frame_id), size)
             self.depth_init[i] = resize_depth(torch.from_numpy(case.init_depth(p.pair_id)), size).half()
             self.T_gt[i] = torch.tensor(np.array(case.poses[p.frame_id], dtype=np.float64))
             self.T_init[i] = torch.tensor(np.array(p.T_init, dtype=np.float64))
@@ -301,7 +300,6 @@ def train_pose(
             does not match the head's `feature_dim`.
     """
     train_sets, train_cases, val_sets, val_cases = split_train_val(data, val)
-    torch.set_num_threads(train_config.threads)
     enc, enc_info = _encoder(encoder, encoder_preset, train_config.seed)
     feature_dim = task_config.net.feature_dim if task_config.head == "poseopt" else task_config.mlp.feature_dim
     if enc.config.dim != feature_dim:
@@ -311,8 +309,13 @@ def train_pose(
         raise InputError(f"size {task_config.size} is not a multiple of the encoder's patch size "
                          f"{enc.config.patch_size}.")
     args = (enc, task_config.size, task_config.render_size, task_config.max_pairs_per_case, progress)
-    train_pairs = PoseFeaturePairs(train_sets, train_cases, *args)
-    val_pairs = PoseFeaturePairs(val_sets, val_cases, *args) if val_sets else None
+    threads = torch.get_num_threads()
+    torch.set_num_threads(train_config.threads)  # encoding the features; `fit` sets its own
+    try:
+        train_pairs = PoseFeaturePairs(train_sets, train_cases, *args)
+        val_pairs = PoseFeaturePairs(val_sets, val_cases, *args) if val_sets else None
+    finally:
+        torch.set_num_threads(threads)
     if not len(train_pairs):
         raise InputError("The training datasets hold no pair.")
     renderers = train_pairs.renderers

@@ -9,7 +9,7 @@ import pytest
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.writer import make_dataset
 from bronchopt.register.base import Frame, check_result, make_method
-from bronchopt.register.pipeline import WEIGHTS
+from bronchopt.models.checkpoint import WEIGHTS_DIR as WEIGHTS
 from bronchopt.train.all import SHIPPED_NAMES
 
 
