@@ -14,6 +14,7 @@ built-in ones are imported lazily, so listing them is cheap. A user's own method
 from __future__ import annotations
 
 import importlib
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
@@ -49,14 +50,20 @@ class RegistrationResult:
         pose: (4, 4) float64 estimated T_world_cam (mm).
         trajectory: (N, 4, 4) float64 every pose the method visited, initial first, `pose` last.
         timings: stage name -> seconds spent, for latency reports.
+        confidence: 0-1, how strongly the frame's evidence supports `pose` over `T_init` (from the
+            verifier); NaN when the method does not judge itself. Low confidence means "keep the prior".
     """
 
     pose: np.ndarray
     trajectory: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
+    confidence: float = float("nan")
 
 
 class Method(Protocol):
+    """A registration method. It may also offer `describe() -> dict` with keys `config` (its resolved
+    settings, JSON-serialisable) and `weights` (the weight files it loaded), recorded as provenance."""
+
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult: ...
 
 
@@ -125,4 +132,7 @@ def check_result(result: RegistrationResult, name: str) -> RegistrationResult:
     traj = np.asarray(result.trajectory, dtype=np.float64).reshape(-1, 4, 4)
     if len(traj) == 0 or not np.isfinite(traj).all():
         raise ValueError(f"method {name!r} returned an empty or non-finite trajectory")
-    return RegistrationResult(pose=pose, trajectory=traj, timings=dict(result.timings))
+    confidence = float(result.confidence)
+    if not (math.isnan(confidence) or 0.0 <= confidence <= 1.0):
+        raise ValueError(f"method {name!r} returned a confidence outside 0-1 ({confidence})")
+    return RegistrationResult(pose=pose, trajectory=traj, timings=dict(result.timings), confidence=confidence)
