@@ -40,7 +40,7 @@ import torch
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import spread_evenly
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
-from bronchopt.register.losses import SDFLossConfig
+from bronchopt.losses.sdf import SDFLossConfig
 from bronchopt.register.refiner import Refiner, RefinerConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster

@@ -45,14 +45,8 @@ import torch
 from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
-from bronchopt.register.losses import (
-    SDFLossConfig,
-    logdepth_render_loss,
-    logdepth_residual,
-    msssim_render_loss,
-    sdf_loss,
-    sdf_loss_derivatives,
-)
+from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
+from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.render.diff import DepthRenderer
 
 

@@ -8,7 +8,7 @@ in the training data. Every image is resized once to `size x size` (`resize_fram
 antialiasing, then 8-bit; depth by `train.depth.resize_depth`) and kept in memory with the poses
 (float32): about 48 KB per pair at 128 px with a depth view, 64 KB with an RGB view.
 
-Loss: the pose network's `L_pose` (`train/pose_loss.py`, `PoseLossConfig` weights) of the one-shot
+Loss: the pose network's `L_pose` (`losses/pose.py`, `PoseLossConfig` weights) of the one-shot
 prediction `T_hat = T_init exp(delta)`, batch mean:
 
     L = lambda_t angle(t_hat, t) + lambda_rot ||log(R_hat^T R)|| + lambda_tm | |t_hat| - |t| |
@@ -56,7 +56,7 @@ from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_con
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
-from bronchopt.train.pose_loss import PoseLossConfig, pose_loss
+from bronchopt.losses.pose import PoseLossConfig, pose_loss
 
 __all__ = [
     "OffsetTaskConfig",

@@ -15,7 +15,7 @@ detached from the previous one (RAFT):
 
     L = sum_i 0.6^(N - i) [ L_pose(T_i) + lambda_r (1 - MS-SSIM(norm d(T_i), norm d(T_gt))) ]
 
-`L_pose`: translation direction + rotation geodesic + translation magnitude (`train/pose_loss.py`,
+`L_pose`: translation direction + rotation geodesic + translation magnitude (`losses/pose.py`,
 paper weights); `d(T)`: the case mesh's differentiable depth (`DepthRenderer`) at `render_size` px, so
 the render term pulls the pose through the depth's exact pose derivative; `d(T_gt)` is rendered once
 per pair at dataset build. `render_size = 0` drops the render term.
@@ -54,7 +54,7 @@ from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_con
 from bronchopt.train.data import data_summary, split_train_val
 from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
-from bronchopt.train.pose_loss import PoseLossConfig, pose_sequence_loss
+from bronchopt.losses.pose import PoseLossConfig, pose_sequence_loss
 
 __all__ = ["PoseTaskConfig", "PoseFeaturePairs", "PoseTask", "train_pose", "add_train_pose_parser", "EXPORT",
            "encode_pairs"]

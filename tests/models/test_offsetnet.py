@@ -7,7 +7,7 @@ import torch
 
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig
-from bronchopt.train.pose_loss import pose_loss
+from bronchopt.losses.pose import pose_loss
 from tests.models.test_pose_net import depth_as_rgb, tube_depth, tube_poses
 
 torch.set_num_threads(1)

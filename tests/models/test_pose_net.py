@@ -23,7 +23,7 @@ from bronchopt.models.pose_net import (
 )
 from bronchopt.models.warp import WarpConfig
 from bronchopt.render.diff import DepthRenderer
-from bronchopt.train.pose_loss import pose_sequence_loss
+from bronchopt.losses.pose import pose_sequence_loss
 
 torch.set_num_threads(1)
 

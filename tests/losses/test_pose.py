@@ -10,10 +10,8 @@ import torch
 
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.se3 import look_along, se3_exp
-from bronchopt.train.pose_loss import (
+from bronchopt.losses.pose import (
     PoseLossConfig,
-    ms_ssim_window,
-    normalize_depth_pair,
     pose_loss,
     pose_sequence_loss,
     relative_translation,
@@ -22,6 +20,7 @@ from bronchopt.train.pose_loss import (
     sequence_weights,
     translation_direction_loss,
 )
+from bronchopt.losses.render import ms_ssim_window, normalize_depth_pair
 
 torch.set_num_threads(1)
 F64 = torch.float64

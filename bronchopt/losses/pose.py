@@ -1,4 +1,4 @@
-"""The pose network's training loss (DESIGN §5 "Pose loss", paper Sec. 2.3), as pure functions.
+"""The pose networks' training loss (DESIGN §5 "Pose loss", paper Sec. 2.3), as pure functions.
 
 For one refinement step with predicted pose `T_hat` and true pose `T` (both `T_world_cam`, mm):
 
@@ -35,11 +35,13 @@ product, 0 when `t_hat = t` up to rounding, without arccos' infinite slope at 1)
   for a network that starts with steps of a few hundredths of a millimetre, so it stays far below them.
 With the gates every value and gradient is finite, including `t = 0` or `t_hat = 0` exactly.
 
-**Render term.** The two depth maps of a pair are divided by one shared scale, the largest valid depth
-of either map (detached, so the scale is a normaliser, not something to learn), so they lie in [0, 1]
-and keep their relative scale; pixels without surface (depth 0) become 1, "far". MS-SSIM is
-`pytorch_msssim.ms_ssim` with its 5 levels; the window is the largest odd size <= 11 for which the
-coarsest level still fits (`side > 16 (win - 1)`): 7 at 128 px, 11 at 224 px, 3 at 64 px.
+**Render term.** `losses.render.msssim_render_loss` with `normalization="shared_max"`: the two depth
+maps of a pair are divided by one shared scale, the largest valid depth of either map (detached, so
+the scale is a normaliser, not something to learn), so they lie in [0, 1] and keep their relative
+scale; pixels without surface (depth 0) become 1, "far". MS-SSIM keeps its 5 levels; the window is
+the largest odd size <= 11 for which the coarsest level still fits (`side > 16 (win - 1)`): 7 at
+128 px, 11 at 224 px, 3 at 64 px. Why this differs from the refiner's normalisation: see
+`losses/render.py`.
 """
 
 from __future__ import annotations
@@ -47,10 +49,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from pytorch_msssim import ms_ssim
 
 from bronchopt.config import check_keys
 from bronchopt.geometry.se3 import inverse, rotation_angle
+from bronchopt.losses.render import msssim_render_loss
 
 __all__ = [
     "PoseLossConfig",
@@ -61,8 +63,6 @@ __all__ = [
     "rotation_geodesic_loss",
     "translation_magnitude_loss",
     "pose_loss",
-    "normalize_depth_pair",
-    "ms_ssim_window",
     "render_loss",
     "sequence_weights",
     "sequence_loss",
@@ -201,41 +201,16 @@ def pose_loss(
     return total, direction, rotation, magnitude
 
 
-def normalize_depth_pair(depth_a: torch.Tensor, depth_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two depth maps `(B, H, W)` mm (0 = no surface) -> `(B, 1, H, W)` each in [0, 1], divided by the
-    pair's shared scale (the largest valid depth of either, detached); no surface becomes 1."""
-    va, vb = depth_a > 0, depth_b > 0
-    zero = torch.zeros((), dtype=depth_a.dtype, device=depth_a.device)
-    scale = torch.maximum(torch.where(va, depth_a, zero).flatten(1).amax(1),
-                          torch.where(vb, depth_b, zero).flatten(1).amax(1)).detach()
-    scale = torch.where(scale > 0, scale, torch.ones_like(scale))[:, None, None]
-    a = torch.where(va, depth_a / scale, torch.ones_like(depth_a))
-    b = torch.where(vb, depth_b / scale, torch.ones_like(depth_b))
-    return a[:, None], b[:, None]
-
-
-def ms_ssim_window(side: int, largest: int = 11) -> int:
-    """The largest odd MS-SSIM window <= `largest` for which 5 levels fit an image of smaller side
-    `side` px (`side > 16 (win - 1)`, pytorch-msssim's requirement)."""
-    for win in range(largest | 1, 2, -2):
-        if side > 16 * (win - 1):
-            return win
-    raise ValueError(f"depth maps of side {side} px are too small for 5-level MS-SSIM (need > 32 px)")
-
-
 def render_loss(depth_hat: torch.Tensor, depth_true: torch.Tensor) -> torch.Tensor:
-    """`1 - MS-SSIM(norm(d_hat), norm(d))` per pair, (B,), for depth maps `(B, H, W)` mm rendered at
-    the predicted and the true pose (`normalize_depth_pair`, `ms_ssim_window`); in at least float32
-    with autocast off."""
+    """`1 - MS-SSIM(norm(d_hat), norm(d))` per pair, (B,), for depth maps `(B, H, W)` mm (0 = no
+    surface) rendered at the predicted and the true pose: `render.msssim_render_loss` with the
+    `shared_max` normalisation (5 levels, window <= 11); in at least float32 with autocast off."""
     if depth_hat.ndim == 4 and depth_hat.shape[1] == 1:
         depth_hat, depth_true = depth_hat[:, 0], depth_true[:, 0]
     if depth_hat.shape != depth_true.shape or depth_hat.ndim != 3:
         raise ValueError(f"depth maps must both be (B, H, W), got {tuple(depth_hat.shape)} and "
                          f"{tuple(depth_true.shape)}")
-    with torch.autocast(depth_hat.device.type, enabled=False):
-        a, b = normalize_depth_pair(*_at_least_float32(depth_hat, depth_true))
-        win = ms_ssim_window(min(a.shape[-2:]))
-        return 1.0 - ms_ssim(a, b, data_range=1.0, size_average=False, win_size=win)
+    return msssim_render_loss(depth_hat, depth_hat > 0, depth_true, depth_true > 0, normalization="shared_max")
 
 
 def sequence_weights(n: int, gamma: float = 0.6, dtype=torch.float32, device=None) -> torch.Tensor:
