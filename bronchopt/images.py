@@ -1,4 +1,20 @@
-"""PNG files of the dataset format (DESIGN §3): 8-bit RGB images and 16-bit depth in 0.01 mm steps."""
+"""Frames and depth maps as arrays: every resize, normalisation and dtype conversion of them, and the
+PNG files of the dataset format (DESIGN §3: 8-bit RGB images and 16-bit depth in 0.01 mm steps).
+
+Conventions: a frame is `(H, W, 3) uint8` on disk and in `Frame.rgb`, `(3, H, W)` / `(B, 3, H, W)` float
+in [0, 1] in torch; a depth map is z-depth in mm (or any positive scale, for an estimate), 0 or
+non-finite where there is no surface.
+
+Resizes (the one place each kind lives):
+- `resize_rgb`: frames, bilinear with antialiasing (what the networks see);
+- `resize_frame`: the same on a uint8 frame, rounded back to uint8 (the training caches);
+- `resize_depth`: a depth map to a training side, averaging log-depth over each output pixel's valid
+  input pixels ("area");
+- `sample_depth`: a depth map at a camera's coarser pixel centres, bilinear over valid pixels only
+  (the refiner's levels: point samples, like a render at that size);
+- `resize_map`: a smooth per-pixel map (log-depth, a relative depth estimate), bilinear.
+Normalisations: `rgb_to_input`, `depth_to_input` (the encoder's input convention).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 
 from bronchopt import fileio
@@ -17,6 +34,8 @@ DEPTH_SCALE = 100.0  # PNG value = round(depth_mm * DEPTH_SCALE); 0 = no surface
 # zlib level 1: ~3x faster to write than the default at ~10 % larger files; lossless either way.
 _PNG_COMPRESS = 1
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def rgb_to_tensor(rgb: np.ndarray) -> torch.Tensor:
@@ -37,6 +56,114 @@ def depth_to_uint16(depth_mm: torch.Tensor | np.ndarray, scale: float = DEPTH_SC
     if q.max(initial=0) > 65535:
         raise ValueError(f"depth {q.max() / scale:.1f} mm exceeds the 16-bit PNG range ({65535 / scale:.1f} mm)")
     return q.astype(np.uint16)
+
+
+def uint8_to_float(x: torch.Tensor) -> torch.Tensor:
+    """A uint8 image tensor (any shape) -> float32 in [0, 1]."""
+    return x.float() / 255.0
+
+
+# --- resizes ---------------------------------------------------------------------------------------
+
+def _hw(size: int | tuple[int, int]) -> tuple[int, int]:
+    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
+def resize_rgb(rgb: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
+    """(B, 3, H, W) float -> (B, 3, h, w), `size` = side or (h, w); bilinear with antialiasing (the
+    input itself when already that size)."""
+    hw = _hw(size)
+    if tuple(rgb.shape[-2:]) == hw:
+        return rgb
+    return F.interpolate(rgb, size=hw, mode="bilinear", align_corners=False, antialias=True)
+
+
+def resize_frame(rgb: np.ndarray, size: int) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB -> (3, size, size) uint8: `resize_rgb`, rounded back to 8 bits. The one
+    resize of frames into the training caches (depth, encoder, pose, OffsetNet) and OffsetNet's inference."""
+    return (resize_rgb(rgb_to_tensor(rgb)[None], size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
+
+
+def resize_depth(depth: torch.Tensor, size: int) -> torch.Tensor:
+    """(H, W) depth mm, 0 = no surface -> (size, size): mean log-depth over each output pixel's valid
+    input pixels ("area" footprints), 0 where fewer than half of them are valid."""
+    if tuple(depth.shape) == (size, size):
+        return depth.clone()
+    valid = (depth > 0).float()[None, None]
+    z = torch.log(torch.where(depth > 0, depth, 1.0))[None, None] * valid
+    zs = F.interpolate(z, size=(size, size), mode="area")
+    vs = F.interpolate(valid, size=(size, size), mode="area")
+    return torch.where(vs > 0.5, torch.exp(zs / vs.clamp_min(1e-6)), 0.0)[0, 0]
+
+
+def sample_depth(depth: torch.Tensor, valid: torch.Tensor, size: tuple[int, int]
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A depth map `(H, W)` (0 where not `valid (H, W)`) at the pixel centres of a `size = (h, w)`
+    image: `(depth (1, h, w), known (1, h, w) bool)`.
+
+    Bilinear at the output pixels' centres (`Camera.resized`'s mapping, align_corners=False), i.e.
+    point samples like a depth rendered at that size, so that the true depth matches the render at
+    the true pose; an output pixel is known only where its four input neighbours are valid.
+    """
+    m = valid.to(torch.float32)[None, None]
+    num = F.interpolate(depth[None, None], size=size, mode="bilinear", align_corners=False)
+    den = F.interpolate(m, size=size, mode="bilinear", align_corners=False)
+    known = den > 0.999
+    out = torch.where(known, num / den.clamp_min(1e-6), torch.zeros_like(num))
+    return out[:, 0], known[:, 0]
+
+
+def resize_map(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A smooth per-pixel map `(B, H, W)` (log-depth, a relative depth estimate) -> `(B, h, w)`,
+    bilinear at the output pixels' centres (the input itself when already that size)."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
+
+
+# --- the encoder's input convention ----------------------------------------------------------------
+
+def rgb_to_input(rgb: torch.Tensor) -> torch.Tensor:
+    """rgb: (B, 3, H, W) float in [0, 1] -> (B, 3, H, W) normalised with the ImageNet mean and std
+    (what DINOv3 was trained on)."""
+    if rgb.ndim != 4 or rgb.shape[1] != 3:
+        raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
+    mean = torch.tensor(IMAGENET_MEAN, dtype=rgb.dtype, device=rgb.device)[:, None, None]
+    std = torch.tensor(IMAGENET_STD, dtype=rgb.dtype, device=rgb.device)[:, None, None]
+    return (rgb - mean) / std
+
+
+def depth_to_input(depth: torch.Tensor, quantile: float = 0.99) -> torch.Tensor:
+    """Depth map as encoder input: normalised inverse depth as a grey image, then `rgb_to_input`.
+
+    `g = clamp((1/d) / Q, 0, 1)` with Q the `quantile` of 1/d over the image's valid pixels, and `g = 0`
+    where there is no surface (d <= 0 or not finite, i.e. infinitely far). Dividing by a per-image
+    statistic of 1/d makes the result invariant to scaling the depth (metric, rendered or up-to-scale
+    estimates all look alike); a high quantile rather than the maximum keeps one near pixel from
+    darkening the image. Near walls are bright and the distal lumen dark, as in a bronchoscope frame
+    lit from the tip. The grey image goes to all three channels, which then get the ImageNet
+    normalisation, so both modalities share one input convention.
+
+    Args:
+        depth: (B, H, W) or (B, 1, H, W) z-depth in mm (any positive scale); 0 means no surface.
+        quantile: the inverse-depth quantile that maps to 1.
+    Returns:
+        (B, 3, H, W) float; an image without any valid pixel gives the normalised black image.
+    """
+    if depth.ndim == 4 and depth.shape[1] == 1:
+        depth = depth[:, 0]
+    if depth.ndim != 3:
+        raise ValueError(f"depth must be (B, H, W) or (B, 1, H, W), got shape {tuple(depth.shape)}")
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
+    depth = depth.float()
+    valid = torch.isfinite(depth) & (depth > 0)
+    inv = torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+    flat = torch.where(valid, inv, torch.full_like(inv, float("nan"))).flatten(1)
+    q = torch.nanquantile(flat, quantile, dim=1)  # NaN for an image with no valid pixel
+    q = torch.where(torch.isfinite(q) & (q > 0), q, torch.ones_like(q))
+    grey = (inv / q[:, None, None]).clamp(0.0, 1.0)
+    return rgb_to_input(grey[:, None].expand(-1, 3, -1, -1))
 
 
 def encode_png(a: np.ndarray) -> bytes:
@@ -109,14 +236,3 @@ def read_depth_array(path: str | Path, scale: float = DEPTH_SCALE) -> np.ndarray
     if a.ndim != 2 or img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise InputError(f"{path}: a depth PNG must be one 16-bit channel, got mode {img.mode}, shape {a.shape}.")
     return a.astype(np.float32) / np.float32(scale)
-
-
-def read_rgb_png(path: str | Path) -> torch.Tensor:
-    """(3, H, W) float32 in [0, 1]."""
-    img = _open(Path(path)).convert("RGB")
-    return torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1).contiguous()
-
-
-def read_depth_png(path: str | Path, scale: float = DEPTH_SCALE) -> torch.Tensor:
-    """(H, W) float32 z-depth in mm (0 = no surface)."""
-    return torch.from_numpy(read_depth_array(path, scale))

@@ -4,5 +4,6 @@
   the refiner and pose training;
 - `sdf`: the refiner's SDF barrier;
 - `pose`: the pose networks' loss (direction, rotation, magnitude, render term, sequence weights);
-- `infonce`: the encoder's contrastive loss.
+- `infonce`: the encoder's contrastive loss;
+- `depth`: the depth network's scale-invariant loss.
 """

@@ -38,13 +38,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import check_keys
-from bronchopt.images import rgb_to_tensor
+from bronchopt.images import resize_map, resize_rgb
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
@@ -55,8 +54,6 @@ __all__ = [
     "DepthNetEstimator",
     "load_depth_estimator",
     "save_depth_net",
-    "resize_rgb",
-    "resize_frame",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
     "CHECKPOINT_FORMAT",
@@ -173,19 +170,6 @@ class DepthNet(nn.Module):
         return DepthNetOutput(log_depth=self.head(torch.cat([x, rgb - 0.5], dim=1))[:, 0])
 
 
-def resize_rgb(rgb: torch.Tensor, size: int) -> torch.Tensor:
-    """(B, 3, H, W) -> (B, 3, size, size), bilinear with antialiasing (identity when already that size)."""
-    if tuple(rgb.shape[-2:]) == (size, size):
-        return rgb
-    return F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-
-
-def resize_frame(rgb: np.ndarray, size: int) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB -> (3, size, size) uint8: `resize_rgb`, rounded back to 8 bits. The one
-    resize of frames into the training caches (depth, pose, OffsetNet) and OffsetNet's inference."""
-    return (resize_rgb(rgb_to_tensor(rgb)[None], size)[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
-
-
 class DepthNetEstimator:
     """A `DepthEstimator` around a `DepthNet`: resizes in and out, no gradient, never edits its input.
 
@@ -214,9 +198,7 @@ class DepthNetEstimator:
             raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
         H, W = rgb.shape[-2:]
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
-        z = self.net(x).log_depth
-        if (H, W) != tuple(z.shape[-2:]):
-            z = F.interpolate(z[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        z = resize_map(self.net(x).log_depth, (H, W))
         return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
 
 

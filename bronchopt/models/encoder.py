@@ -45,6 +45,8 @@ from torch import nn
 
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
+# The input convention lives in `images`; importable from here too (code written before issue 13 does).
+from bronchopt.images import depth_to_input, rgb_to_input  # noqa: F401
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, read_torch_file, save_checkpoint
 from bronchopt.models.dinov3_keys import BIAS_MASK_SUFFIX, dinov3_key_map
 
@@ -55,17 +57,10 @@ __all__ = [
     "BronchoEncoder",
     "RopeEmbedding",
     "rope_apply",
-    "rgb_to_input",
-    "depth_to_input",
     "load_dinov3",
     "save_encoder",
     "load_encoder",
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
 ]
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass(frozen=True)
@@ -304,49 +299,6 @@ class BronchoEncoder(nn.Module):
         prefix = 1 + self.config.n_registers
         features = tokens[:, prefix:].transpose(1, 2).reshape(B, -1, h, w)
         return EncoderOutput(features=features, cls_token=tokens[:, 0])
-
-
-def rgb_to_input(rgb: torch.Tensor) -> torch.Tensor:
-    """rgb: (B, 3, H, W) float in [0, 1] -> (B, 3, H, W) normalised with the ImageNet mean and std
-    (what DINOv3 was trained on)."""
-    if rgb.ndim != 4 or rgb.shape[1] != 3:
-        raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
-    mean = torch.tensor(IMAGENET_MEAN, dtype=rgb.dtype, device=rgb.device)[:, None, None]
-    std = torch.tensor(IMAGENET_STD, dtype=rgb.dtype, device=rgb.device)[:, None, None]
-    return (rgb - mean) / std
-
-
-def depth_to_input(depth: torch.Tensor, quantile: float = 0.99) -> torch.Tensor:
-    """Depth map as encoder input: normalised inverse depth as a grey image, then `rgb_to_input`.
-
-    `g = clamp((1/d) / Q, 0, 1)` with Q the `quantile` of 1/d over the image's valid pixels, and `g = 0`
-    where there is no surface (d <= 0 or not finite, i.e. infinitely far). Dividing by a per-image
-    statistic of 1/d makes the result invariant to scaling the depth (metric, rendered or up-to-scale
-    estimates all look alike); a high quantile rather than the maximum keeps one near pixel from
-    darkening the image. Near walls are bright and the distal lumen dark, as in a bronchoscope frame
-    lit from the tip. The grey image goes to all three channels, which then get the ImageNet
-    normalisation, so both modalities share one input convention.
-
-    Args:
-        depth: (B, H, W) or (B, 1, H, W) z-depth in mm (any positive scale); 0 means no surface.
-        quantile: the inverse-depth quantile that maps to 1.
-    Returns:
-        (B, 3, H, W) float; an image without any valid pixel gives the normalised black image.
-    """
-    if depth.ndim == 4 and depth.shape[1] == 1:
-        depth = depth[:, 0]
-    if depth.ndim != 3:
-        raise ValueError(f"depth must be (B, H, W) or (B, 1, H, W), got shape {tuple(depth.shape)}")
-    if not 0.0 < quantile <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
-    depth = depth.float()
-    valid = torch.isfinite(depth) & (depth > 0)
-    inv = torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
-    flat = torch.where(valid, inv, torch.full_like(inv, float("nan"))).flatten(1)
-    q = torch.nanquantile(flat, quantile, dim=1)  # NaN for an image with no valid pixel
-    q = torch.where(torch.isfinite(q) & (q > 0), q, torch.ones_like(q))
-    grey = (inv / q[:, None, None]).clamp(0.0, 1.0)
-    return rgb_to_input(grey[:, None].expand(-1, 3, -1, -1))
 
 
 def load_dinov3(encoder: BronchoEncoder, path: str | Path) -> BronchoEncoder:

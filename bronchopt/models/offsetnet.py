@@ -27,10 +27,13 @@ from torch import nn
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
-from bronchopt.models.encoder import depth_to_input, rgb_to_input
+from bronchopt.images import depth_to_input, rgb_to_input
 from bronchopt.models.pose_net import apply_update
 
-__all__ = ["OffsetNetConfig", "OffsetNetOutput", "OffsetNet"]
+__all__ = ["OffsetNetConfig", "OffsetNetOutput", "OffsetNet", "DEFAULT_SIZE"]
+
+# The side (px) OffsetNet works at unless its checkpoint says otherwise (training default, inference fallback).
+DEFAULT_SIZE = 128
 
 
 @dataclass(frozen=True)

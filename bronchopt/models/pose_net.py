@@ -47,7 +47,8 @@ from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import se3_exp
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
-from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
+from bronchopt.images import depth_to_input, rgb_to_input
+from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.models.warp import WarpConfig, relative_pose, warp_features
 
 __all__ = [

@@ -25,7 +25,7 @@ import torch
 
 from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
-from bronchopt.images import rgb_to_tensor
+from bronchopt.images import resize_map, rgb_to_tensor
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.refiner import Refiner, RefinerConfig
 from bronchopt.render.diff import DepthRenderer
@@ -79,9 +79,7 @@ class DiffRendMethod:
         rgb = rgb_to_tensor(frame.rgb)[None]
         with torch.no_grad():
             d = self._estimator(rgb)[0].to(torch.float32)
-        if d.shape != (camera.height, camera.width):
-            d = torch.nn.functional.interpolate(d[None, None], size=(camera.height, camera.width),
-                                                mode="bilinear", align_corners=False)[0, 0]
+        d = resize_map(d[None], (camera.height, camera.width))[0]
         return d
 
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:

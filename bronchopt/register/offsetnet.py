@@ -31,8 +31,8 @@ from bronchopt.models.offsetnet import OffsetNet, load_offsetnet
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.render.appearance import Shader
 from bronchopt.render.raycast import Raycaster
-from bronchopt.models.depth_net import resize_frame
-from bronchopt.train.offsetnet import DEFAULT_SIZE
+from bronchopt.images import resize_frame
+from bronchopt.models.offsetnet import DEFAULT_SIZE
 
 __all__ = ["OffsetNetMethod", "offsetnet"]
 

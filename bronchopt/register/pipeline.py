@@ -55,8 +55,9 @@ from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
 from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import resize_rgb
-from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
+from bronchopt.images import resize_rgb
+from bronchopt.images import depth_to_input, rgb_to_input
+from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.diffrend import DepthEstimator, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig

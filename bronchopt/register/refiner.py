@@ -45,6 +45,7 @@ import torch
 from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
+from bronchopt.images import sample_depth
 from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.render.diff import DepthRenderer
@@ -281,15 +282,7 @@ class Refiner:
         cam = camera.resized(size, h)
         if (h, size) == tuple(d.shape):
             return _Level(cam, d[None], valid[None])
-        # Bilinear at the coarse pixels' centres (the `Camera.resized` mapping is align_corners=False),
-        # i.e. point samples like the rendered depth, so that the true depth matches the render at the
-        # true pose; a coarse pixel is known only where its four neighbours are.
-        m = valid.to(torch.float32)[None, None]
-        num = torch.nn.functional.interpolate(d[None, None], size=(h, size), mode="bilinear", align_corners=False)
-        den = torch.nn.functional.interpolate(m, size=(h, size), mode="bilinear", align_corners=False)
-        known = den > 0.999
-        out = torch.where(known, num / den.clamp_min(1e-6), torch.zeros_like(num))
-        return _Level(cam, out[:, 0], known[:, 0])
+        return _Level(cam, *sample_depth(d, valid, (h, size)))
 
     def _cast(self, T: torch.Tensor, camera: Camera) -> torch.Tensor:
         """Hit triangle ids `(B, H, W)` at poses `T (B, 4, 4)`: only the ids, which is all the

@@ -1,15 +1,19 @@
-"""Training data shared by every task: loading dataset folders, the validation split, and the data
-summary recorded in each run's config.json."""
+"""Training data shared by every task: loading dataset folders, the validation split, the data
+summary recorded in each run's config.json, and the cached views of the depth and encoder tasks."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Sequence
 
+import torch
+from torch.utils.data import Dataset
+
 from bronchopt.dataset.reader import BenchmarkDataset, load_dataset
 from bronchopt.errors import InputError
+from bronchopt.images import resize_depth, resize_frame, uint8_to_float
 
-__all__ = ["load_datasets", "split_train_val", "data_summary"]
+__all__ = ["load_datasets", "split_train_val", "data_summary", "DepthViews"]
 
 
 def load_datasets(dirs: Sequence[str | Path], what: str) -> list[BenchmarkDataset]:
@@ -58,3 +62,48 @@ def data_summary(datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[
              "seed": ds.meta.get("seed"),
              "appearance_seed": ds.meta.get("generator", {}).get("appearance", {}).get("texture_seed")}
             for ds, keep in zip(datasets, cases)]
+
+
+class DepthViews(Dataset):
+    """Every view (RGB + true depth) of some dataset folders, resized to `size`, cached in memory
+    (uint8 RGB, float16 depth; `images.resize_frame`, `images.resize_depth`): the data of the depth and
+    encoder tasks.
+
+    Each item: rgb (3, S, S) float32 in [0, 1]; depth (S, S) float32 mm, 0 = no surface.
+
+    Args:
+        datasets: loaded dataset folders.
+        size: output side in px.
+        init_views: include the initial-pose views of train-mode datasets.
+        cases: per dataset, the case names to use (None = all).
+    """
+
+    def __init__(self, datasets: Sequence[BenchmarkDataset], size: int, init_views: bool = True,
+                 cases: Sequence[Sequence[str] | None] | None = None) -> None:
+        self.size = size
+        self.views: list[tuple[BenchmarkDataset, str, str, int]] = []
+        for i, ds in enumerate(datasets):
+            keep = None if cases is None else cases[i]
+            for name, case in ds.cases.items():
+                if keep is not None and name not in keep:
+                    continue
+                self.views += [(ds, name, "frame", f) for f in case.poses]
+                if init_views and ds.mode == "train":
+                    self.views += [(ds, name, "init", p.pair_id) for p in case.pairs]
+        self._cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def _load(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ds, name, kind, key = self.views[index]
+        case = ds.cases[name]
+        rgb = case.image(key) if kind == "frame" else case.init_image(key)
+        depth = case.depth(key) if kind == "frame" else case.init_depth(key)
+        return resize_frame(rgb, self.size), resize_depth(torch.from_numpy(depth), self.size).half()
+
+    def __getitem__(self, index: int) -> dict:
+        if index not in self._cache:
+            self._cache[index] = self._load(index)
+        rgb, depth = self._cache[index]
+        return {"rgb": uint8_to_float(rgb), "depth": depth.float()}

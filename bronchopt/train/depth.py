@@ -8,7 +8,7 @@ to `size x size` (RGB bilinear with antialiasing, then 8-bit; depth by averaging
 valid pixels under each output pixel, 0 where fewer than half are valid) and kept in memory
 (about 80 KB per view at 128 px).
 
-Loss, on `g = z - log d` over the pixels with a surface (`z`: predicted log-depth, `d`: true depth):
+Loss (`losses/depth.py`), on `g = z - log d` over the pixels with a surface (`z`: predicted log-depth, `d`: true depth):
 
     L = SI + w_grad * GM
     SI = mean(g^2) - mean(g)^2                          per image (Eigen et al. 2014, lambda = 1)
@@ -35,25 +35,19 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import Dataset
 
 from bronchopt import fileio
-from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
-from bronchopt.models.depth_net import DepthNet, DepthNetConfig, resize_frame, save_depth_net
+from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
+from bronchopt.train.data import DepthViews, data_summary, split_train_val
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 
 __all__ = [
     "DepthTaskConfig",
-    "DepthViews",
     "DepthTask",
-    "si_log_loss",
-    "gradient_matching_loss",
-    "resize_depth",
     "train_depth",
     "add_train_depth_parser",
 ]
@@ -91,118 +85,6 @@ class DepthTaskConfig:
         d = asdict(self)
         d["net"] = asdict(self.net)
         return d
-
-
-# --- losses ----------------------------------------------------------------------------------------
-
-def _log_residual(log_pred: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """g = log_pred - log depth (0 where invalid) and the valid mask, (B, H, W), float32 or wider."""
-    if log_pred.shape != depth.shape or log_pred.ndim != 3:
-        raise ValueError(f"log_pred and depth must both be (B, H, W), got {tuple(log_pred.shape)} "
-                         f"and {tuple(depth.shape)}")
-    dtype = torch.promote_types(torch.promote_types(log_pred.dtype, depth.dtype), torch.float32)
-    valid = (depth > 0) & torch.isfinite(depth)
-    g = torch.where(valid, log_pred.to(dtype) - torch.log(torch.where(valid, depth, 1.0).to(dtype)), 0.0)
-    return g, valid.to(dtype)
-
-
-def si_log_loss(log_pred: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """Scale-invariant log loss (Eigen 2014, lambda = 1), mean over the batch.
-
-    Args:
-        log_pred: (B, H, W) predicted log-depth (any additive constant).
-        depth: (B, H, W) true depth mm (or any positive scale), 0 where there is no surface.
-    Returns:
-        Scalar: per image `mean(g^2) - mean(g)^2` over its valid pixels, `g = log_pred - log depth`,
-        averaged over the images that have a valid pixel (0 if none has).
-    """
-    g, v = _log_residual(log_pred, depth)
-    n = v.sum(dim=(1, 2))
-    has = n > 0
-    n = n.clamp_min(1.0)
-    mean = (g * v).sum(dim=(1, 2)) / n
-    var = (((g - mean[:, None, None]) ** 2) * v).sum(dim=(1, 2)) / n
-    return (var * has).sum() / has.sum().clamp_min(1)
-
-
-def gradient_matching_loss(log_pred: torch.Tensor, depth: torch.Tensor, scales: int = 4) -> torch.Tensor:
-    """Multi-scale gradient matching on the log residual (Ranftl et al., MiDaS), mean over the batch.
-
-    At scale `s` (every 2^s-th pixel) the mean of `|g(x+1) - g(x)|` over horizontally adjacent pairs of
-    valid pixels plus the same vertically; averaged over the scales. Invariant to a positive scale of
-    either map, since a constant in `g` cancels in its differences.
-
-    Args:
-        log_pred, depth: as in `si_log_loss`.
-        scales: number of scales (>= 1).
-    """
-    g, v = _log_residual(log_pred, depth)
-    total = g.new_zeros(())
-    for s in range(scales):
-        step = 2 ** s
-        gs, vs = g[:, ::step, ::step], v[:, ::step, ::step]
-        dx = (gs[:, :, 1:] - gs[:, :, :-1]).abs() * vs[:, :, 1:] * vs[:, :, :-1]
-        dy = (gs[:, 1:, :] - gs[:, :-1, :]).abs() * vs[:, 1:, :] * vs[:, :-1, :]
-        n = (vs[:, :, 1:] * vs[:, :, :-1]).sum() + (vs[:, 1:, :] * vs[:, :-1, :]).sum()
-        total = total + (dx.sum() + dy.sum()) / n.clamp_min(1.0)
-    return total / scales
-
-
-# --- data ------------------------------------------------------------------------------------------
-
-def resize_depth(depth: torch.Tensor, size: int) -> torch.Tensor:
-    """(H, W) depth mm, 0 = no surface -> (size, size): mean log-depth over each output pixel's valid
-    input pixels ("area" footprints), 0 where fewer than half of them are valid."""
-    if tuple(depth.shape) == (size, size):
-        return depth.clone()
-    valid = (depth > 0).float()[None, None]
-    z = torch.log(torch.where(depth > 0, depth, 1.0))[None, None] * valid
-    zs = F.interpolate(z, size=(size, size), mode="area")
-    vs = F.interpolate(valid, size=(size, size), mode="area")
-    return torch.where(vs > 0.5, torch.exp(zs / vs.clamp_min(1e-6)), 0.0)[0, 0]
-
-
-class DepthViews(Dataset):
-    """Every view (RGB + true depth) of some dataset folders, resized to `size`, cached in memory.
-
-    Each item: rgb (3, S, S) float32 in [0, 1]; depth (S, S) float32 mm, 0 = no surface.
-
-    Args:
-        datasets: loaded dataset folders.
-        size: output side in px.
-        init_views: include the initial-pose views of train-mode datasets.
-        cases: per dataset, the case names to use (None = all).
-    """
-
-    def __init__(self, datasets: Sequence[BenchmarkDataset], size: int, init_views: bool = True,
-                 cases: Sequence[Sequence[str] | None] | None = None) -> None:
-        self.size = size
-        self.views: list[tuple[BenchmarkDataset, str, str, int]] = []
-        for i, ds in enumerate(datasets):
-            keep = None if cases is None else cases[i]
-            for name, case in ds.cases.items():
-                if keep is not None and name not in keep:
-                    continue
-                self.views += [(ds, name, "frame", f) for f in case.poses]
-                if init_views and ds.mode == "train":
-                    self.views += [(ds, name, "init", p.pair_id) for p in case.pairs]
-        self._cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-
-    def __len__(self) -> int:
-        return len(self.views)
-
-    def _load(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        ds, name, kind, key = self.views[index]
-        case = ds.cases[name]
-        rgb = case.image(key) if kind == "frame" else case.init_image(key)
-        depth = case.depth(key) if kind == "frame" else case.init_depth(key)
-        return resize_frame(rgb, self.size), resize_depth(torch.from_numpy(depth), self.size).half()
-
-    def __getitem__(self, index: int) -> dict:
-        if index not in self._cache:
-            self._cache[index] = self._load(index)
-        rgb, depth = self._cache[index]
-        return {"rgb": rgb.float() / 255.0, "depth": depth.float()}
 
 
 # --- the task --------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Fine-tune the Broncho Encoder with InfoNCE (`bronchopt train encoder`; network in `models/encoder.py`).
 
 Data: dataset folders written by `bronchopt make-dataset`, the same views as the depth task
-(`train.depth.DepthViews`: the frame at every true pose and, for train-mode folders, the view at every
+(`train.data.DepthViews`: the frame at every true pose and, for train-mode folders, the view at every
 initial pose; each RGB frame with its rendered depth, resized once to `size x size` and cached, about
 80 KB per view at 128 px). Train on procedural phantoms only.
 
@@ -62,19 +62,17 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from bronchopt import fileio
 from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.losses.infonce import info_nce, retrieval_accuracy
-from bronchopt.models.encoder import (ENCODER_PRESETS, BronchoEncoder, EncoderConfig, depth_to_input, load_dinov3,
-                                      load_encoder, rgb_to_input, save_encoder)
+from bronchopt.images import depth_to_input, rgb_to_input
+from bronchopt.models.encoder import ENCODER_PRESETS, BronchoEncoder, EncoderConfig, load_dinov3, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.depth import DepthViews
+from bronchopt.train.data import DepthViews, data_summary, split_train_val
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 
 __all__ = [
@@ -172,7 +170,7 @@ class EncoderTaskConfig:
 
 class ContrastiveViews(DepthViews):
     """Every pose's RGB frame and rendered depth of some dataset folders, resized to `size`, cached in
-    memory (uint8 RGB, float16 depth): the views and the resizing of `train.depth.DepthViews`.
+    memory (uint8 RGB, float16 depth): the views and the resizing of `train.data.DepthViews`.
 
     Each item: rgb (3, S, S) float32 in [0, 1]; depth (S, S) float32 mm, 0 = no surface.
 
@@ -277,7 +275,6 @@ class EncoderTask:
     def views(self, rgb: torch.Tensor, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """The two augmented variants of every pose: (2B, 3, S, S) encoder input, rows i and B + i being
         pose i's (see the module docstring). Draws from `generator`; the inputs are not edited."""
-        c = self.config
         B = rgb.shape[0]
         rgb, depth = augment.random_dihedral(rgb, depth, generator=generator)
         is_depth = self._modalities(B, generator)

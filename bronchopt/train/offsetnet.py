@@ -4,8 +4,8 @@ Data: train-mode dataset folders written by `bronchopt make-dataset --mode train
 folder has no views at the initial poses and is refused). Each pair gives the frame at the true pose
 (images/), the view rendered at the initial pose (depths_init/, or images_init/ for `view="rgb"`),
 `T_gt` and `T_init`. Train on procedural phantoms only: a real case used for evaluation must never be
-in the training data. Every image is resized once to `size x size` (`resize_frame`: RGB bilinear with
-antialiasing, then 8-bit; depth by `train.depth.resize_depth`) and kept in memory with the poses
+in the training data. Every image is resized once to `size x size` (`images.resize_frame`: RGB bilinear with
+antialiasing, then 8-bit; depth by `images.resize_depth`) and kept in memory with the poses
 (float32): about 48 KB per pair at 128 px with a depth view, 64 KB with an RGB view.
 
 Loss: the pose network's `L_pose` (`losses/pose.py`, `PoseLossConfig` weights) of the one-shot
@@ -50,11 +50,10 @@ from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
-from bronchopt.models.depth_net import resize_frame
-from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, save_offsetnet
+from bronchopt.images import resize_depth, resize_frame, uint8_to_float
+from bronchopt.models.offsetnet import DEFAULT_SIZE, OffsetNet, OffsetNetConfig, save_offsetnet
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 from bronchopt.losses.pose import PoseLossConfig, pose_loss
 
@@ -70,7 +69,6 @@ __all__ = [
 ]
 
 EXPORT = "offsetnet.pt"
-DEFAULT_SIZE = 128
 # The CLI's default recipe (see the module docstring for what it costs).
 DEFAULT_EPOCHS = 20
 DEFAULT_BATCH = 32
@@ -182,8 +180,8 @@ class OffsetPairs(Dataset):
         if index not in self._cache:
             self._cache[index] = self._load(index)
         rgb, view, T_gt, T_init = self._cache[index]
-        view = view.float() if self.view == "depth" else view.float() / 255.0
-        return {"rgb": rgb.float() / 255.0, "view": view, "T_gt": T_gt.clone(), "T_init": T_init.clone()}
+        view = view.float() if self.view == "depth" else uint8_to_float(view)
+        return {"rgb": uint8_to_float(rgb), "view": view, "T_gt": T_gt.clone(), "T_init": T_init.clone()}
 
 
 # --- the task --------------------------------------------------------------------------------------

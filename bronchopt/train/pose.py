@@ -44,15 +44,14 @@ from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
-from bronchopt.models.depth_net import resize_frame
-from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, depth_to_input, load_encoder, rgb_to_input
+from bronchopt.images import depth_to_input, resize_depth, resize_frame, rgb_to_input, uint8_to_float
+from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, load_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig, save_pose_head
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.depth import resize_depth
 from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
 from bronchopt.losses.pose import PoseLossConfig, pose_sequence_loss
 
@@ -171,7 +170,7 @@ class PoseFeaturePairs(Dataset):
             self.T_gt[i] = torch.tensor(np.array(case.poses[p.frame_id], dtype=np.float64))
             self.T_init[i] = torch.tensor(np.array(p.T_init, dtype=np.float64))
             self.case[i] = keys[key]
-        self.F_I, self.F_d = encode_pairs(encoder, rgb.float() / 255.0, self.depth_init.float())
+        self.F_I, self.F_d = encode_pairs(encoder, uint8_to_float(rgb), self.depth_init.float())
         self.depth_gt = None
         if render_size:
             self.depth_gt = torch.zeros(n, render_size, render_size, dtype=torch.float16)

@@ -21,7 +21,7 @@ from bronchopt.losses.pose import render_loss
 from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.register.refiner import Refiner, RefinerConfig
-from tests.register.conftest import camera, centerline_poses, renderer, small_case, small_case_dir, true_depth  # noqa: F401
+from tests.register.conftest import centerline_poses, true_depth
 from tests.register.test_refiner import _perturb
 
 REFERENCE = json.loads((Path(__file__).parent / "refiner_reference.json").read_text())
@@ -76,7 +76,7 @@ CONFIGS = {"default": RefinerConfig(), "paper": RefinerConfig.paper(sizes=(64,))
            "prior_all": RefinerConfig(prior_rot=0.7, prior_trans=0.3, prior_levels="all")}
 
 
-def test_refiner_loss_and_result_are_bit_identical(small_case, renderer, camera):  # noqa: F811
+def test_refiner_loss_and_result_are_bit_identical(small_case, renderer, camera):
     rng = np.random.default_rng(7)  # one stream over the configs, in the reference's order
     for name, cfg in CONFIGS.items():
         ref = Refiner(renderer, small_case.sdf, cfg)

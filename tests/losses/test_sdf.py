@@ -10,7 +10,6 @@ import torch
 
 from bronchopt.anatomy.sdf import sample_sdf
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
-from tests.register.conftest import small_case, small_case_dir  # noqa: F401
 
 CFG = SDFLossConfig(tau=1.0, gamma=2.0, eps=0.01)
 
@@ -55,7 +54,7 @@ def test_sdf_loss_derivatives_match_autograd():
     np.testing.assert_allclose(d2.detach().numpy(), h.numpy(), rtol=1e-10, atol=1e-12)
 
 
-def test_sdf_gradient_pushes_an_outside_camera_inward(small_case):  # noqa: F811
+def test_sdf_gradient_pushes_an_outside_camera_inward(small_case):
     sdf, w2i = small_case.sdf.torch(dtype=torch.float64)
     # A point in the tissue beside the trachea: 1.5 radii off its centerline.
     trachea = small_case.tree.by_id()[small_case.tree.root]

@@ -14,8 +14,10 @@ from bronchopt.errors import InputError
 from bronchopt.eval.metrics import depth_similarity, scale_invariant_log
 from bronchopt.models.depth_net import DepthNet, DepthNetConfig, load_depth_estimator
 from bronchopt.train.cli import add_train_parser
-from bronchopt.train.depth import (DepthTask, DepthTaskConfig, DepthViews, gradient_matching_loss, resize_depth,
-                                   si_log_loss, train_depth)
+from bronchopt.images import resize_depth
+from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
+from bronchopt.train.data import DepthViews
+from bronchopt.train.depth import DepthTask, DepthTaskConfig, train_depth
 from bronchopt.train.loop import TrainConfig
 
 SMALL = DepthNetConfig(size=32, channels=(8, 16, 16), head_channels=4)

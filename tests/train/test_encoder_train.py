@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import pytest
 import torch
@@ -13,8 +12,7 @@ from bronchopt.errors import InputError
 from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_train_parser
-from bronchopt.train.encoder import (ContrastiveEncoder, ContrastiveViews, EncoderTask, EncoderTaskConfig, info_nce,
-                                     retrieval_accuracy, train_encoder)
+from bronchopt.train.encoder import ContrastiveEncoder, ContrastiveViews, EncoderTask, EncoderTaskConfig, train_encoder
 from bronchopt.train.loop import TrainConfig
 
 TINY = EncoderConfig(patch_size=8, dim=32, depth=1, heads=2, n_registers=1, layerscale_init=0.1)
@@ -103,21 +101,6 @@ def test_dihedral_group_and_pairs_move_together():
     assert not torch.equal(ta, a)
     with pytest.raises(ValueError):
         augment.random_dihedral(torch.zeros(2, 3, 4, 5), generator=_g(0))
-
-
-# --- InfoNCE -------------------------------------------------------------------------------------
-
-def test_info_nce_hand_values():
-    eye = torch.eye(6)
-    assert info_nce(eye, 3.0 * eye, temperature=0.01).item() < 1e-6  # matched and orthogonal
-    same = torch.ones(6, 4)
-    assert info_nce(same, same, temperature=0.1).item() == pytest.approx(math.log(6), rel=1e-6)
-    # two orthogonal pairs at T = 1: -log(e / (e + 1)) for each row
-    assert info_nce(torch.eye(2), torch.eye(2), 1.0).item() == pytest.approx(math.log(1 + math.exp(-1)), rel=1e-6)
-    swapped = torch.eye(6)[[1, 0, 2, 3, 4, 5]]
-    assert info_nce(eye, swapped, 0.01) > 10  # a wrong match costs ~ (1 - 0) / T
-    assert retrieval_accuracy(eye, swapped) == pytest.approx(4 / 6)
-    assert retrieval_accuracy(eye, eye) == 1.0
 
 
 # --- views and model ------------------------------------------------------------------------------

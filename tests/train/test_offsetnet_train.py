@@ -16,7 +16,7 @@ from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, load_offsetne
 from bronchopt.register.base import Frame, check_result
 from bronchopt.register.offsetnet import OffsetNetMethod
 from bronchopt.train.cli import add_train_parser
-from bronchopt.train.depth import resize_depth
+from bronchopt.images import resize_depth
 from bronchopt.train.loop import BEST, TrainConfig, load_checkpoint
 from bronchopt.train.offsetnet import OffsetPairs, OffsetTask, OffsetTaskConfig, train_offsetnet
 

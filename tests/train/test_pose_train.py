@@ -9,8 +9,9 @@ import torch
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA
-from bronchopt.models.depth_net import resize_rgb
-from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, rgb_to_input, save_encoder
+from bronchopt.images import resize_rgb
+from bronchopt.images import rgb_to_input
+from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig, load_pose_head
 from bronchopt.train.loop import TrainConfig
