@@ -34,7 +34,6 @@ of a millimetre and milliradian, and a zero raw head returns the input pose exac
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Literal, Protocol, Union
 
@@ -46,7 +45,6 @@ from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import se3_exp
-from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
 from bronchopt.images import depth_to_input, rgb_to_input
 from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.models.warp import WarpConfig, relative_pose, warp_features
@@ -65,6 +63,7 @@ __all__ = [
     "StepHead",
     "IterativeHead",
     "RenderDepthFn",
+    "FeatureLoop",
 ]
 
 RenderDepthFn = Callable[[torch.Tensor, Camera], Union[torch.Tensor, object]]
@@ -246,6 +245,21 @@ class IterativeHead:
         return iterate_features(self, F_I, F_d, depth, T_init, camera, steps)
 
 
+class FeatureLoop(nn.Module):
+    """A pose head's loop from precomputed features as one module call: `forward` is
+    `head.iterate_features`. DistributedDataParallel forwards only `forward`, so training wraps the
+    head in this (`train/pose.py`); its state dict is the head's under the prefix `head.`."""
+
+    def __init__(self, head: nn.Module) -> None:
+        super().__init__()
+        self.head = head
+
+    def forward(self, F_I: torch.Tensor, F_d: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
+                camera: Camera, steps: int | None = None) -> PoseIterations:
+        """Shapes as in `iterate_features`."""
+        return self.head.iterate_features(F_I, F_d, depth, T_init, camera, steps)
+
+
 class PoseNet(IterativeHead, nn.Module):
     """PoseOpt: one refinement step from feature maps (`forward`) and the loop over steps (`iterate`)."""
 
@@ -412,36 +426,3 @@ def _render(fn: RenderDepthFn, T_world_cam: torch.Tensor, camera: Camera) -> tor
         raise ValueError(f"render_depth_fn must return depth ({T_world_cam.shape[0]}, {camera.height}, "
                          f"{camera.width}), got {getattr(depth, 'shape', type(depth).__name__)}")
     return depth.detach().to(T_world_cam.dtype)
-
-
-# --- checkpoints -------------------------------------------------------------------------------------
-
-CHECKPOINT_FORMAT = "bronchopt-pose-net/1"
-SHIPPED_CHECKPOINT = WEIGHTS_DIR / "pose_net.pt"
-
-
-def save_pose_head(net: nn.Module, path: str | Path, size: int, meta: dict | None = None) -> None:
-    """Write a pose head (`PoseNet` or `PoseMLP`) with the frame side `size` it was trained at."""
-    from bronchopt.models.pose_mlp import PoseMLP
-
-    head = "mlp" if isinstance(net, PoseMLP) else "poseopt"
-    save_checkpoint(net, path, CHECKPOINT_FORMAT, {"head": head, "size": size, "net": asdict(net.config)}, meta)
-
-
-def load_pose_head(path: str | Path | None = None) -> tuple[nn.Module, int]:
-    """`(pose head in eval mode, frame side it was trained at)` from a `save_pose_head` file; None =
-    the shipped `bronchopt/weights/pose_net.pt`.
-
-    Raises:
-        InputError: missing or foreign file, or weights that do not fit.
-    """
-    from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
-
-    def build(c: dict) -> nn.Module:
-        if c.get("head") == "mlp":
-            return PoseMLP(PoseMLPConfig.from_dict(c["net"]))
-        return PoseNet(PoseNetConfig.from_dict(c["net"]))
-
-    path = SHIPPED_CHECKPOINT if path is None else Path(path)
-    net, payload = build_from_checkpoint(path, CHECKPOINT_FORMAT, "pose-network", "bronchopt train pose", build)
-    return net, int(payload["config"]["size"])

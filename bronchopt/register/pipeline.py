@@ -175,7 +175,7 @@ def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Liter
     """A pipeline from the weights in `weights` (default: the package's): the encoder `encoder.pt`
     (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it."""
     from bronchopt.models.encoder import load_encoder
-    from bronchopt.models.pose_net import load_pose_head
+    from bronchopt.models.pose_head import load_pose_head
 
     weights = Path(weights)
     enc = load_encoder(weights / _ENCODERS[encoder])

@@ -13,7 +13,7 @@ from bronchopt.dataset.reader import BenchmarkDataset, load_dataset
 from bronchopt.errors import InputError
 from bronchopt.images import resize_depth, resize_frame, uint8_to_float
 
-__all__ = ["load_datasets", "split_train_val", "data_summary", "DepthViews"]
+__all__ = ["load_datasets", "split_train_val", "data_summary", "dataset_jsons", "DepthViews"]
 
 
 def load_datasets(dirs: Sequence[str | Path], what: str) -> list[BenchmarkDataset]:
@@ -62,6 +62,11 @@ def data_summary(datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[
              "seed": ds.meta.get("seed"),
              "appearance_seed": ds.meta.get("generator", {}).get("appearance", {}).get("texture_seed")}
             for ds, keep in zip(datasets, cases)]
+
+
+def dataset_jsons(*groups: Sequence[BenchmarkDataset]) -> list[Path]:
+    """The `dataset.json` of every dataset in `groups` (training, validation), for the run's provenance."""
+    return [Path(ds.root) / "dataset.json" for group in groups for ds in group]
 
 
 class DepthViews(Dataset):

@@ -42,8 +42,8 @@ from bronchopt.errors import InputError
 from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
 from bronchopt.models.depth_net import DepthNet, DepthNetConfig, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import DepthViews, data_summary, split_train_val
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
+from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
 
 __all__ = [
     "DepthTaskConfig",
@@ -89,7 +89,7 @@ class DepthTaskConfig:
 
 # --- the task --------------------------------------------------------------------------------------
 
-class DepthTask:
+class DepthTask(Task):
     """Loss of the depth network on a batch {rgb (B, 3, S, S), depth (B, S, S) mm}."""
 
     def __init__(self, config: DepthTaskConfig) -> None:
@@ -174,13 +174,18 @@ def train_depth(
     torch.manual_seed(train_config.seed)
     net = DepthNet(task_config.net)
     history = fit(net, DepthTask(task_config), train_views, val_views, train_config, out, config,
-                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train depth")
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train depth",
+                  datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(net, out, history, train_config, config, "bronchopt-depth-net-meta/1")
-    save_depth_net(net.cpu(), Path(out) / EXPORT, meta={k: meta[k] for k in ("parameters", "best_epoch",
-                                                                              "train_seconds")})
-    fileio.write_json(Path(out) / "depth_net.json", meta)
+
+    def export() -> None:
+        save_depth_net(net.cpu(), Path(out) / EXPORT,
+                       meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds")})
+        fileio.write_json(Path(out) / "depth_net.json", meta)
+
+    on_main(export)
     return meta
 
 

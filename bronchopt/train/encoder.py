@@ -72,8 +72,8 @@ from bronchopt.images import depth_to_input, rgb_to_input
 from bronchopt.models.encoder import ENCODER_PRESETS, BronchoEncoder, EncoderConfig, load_dinov3, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import DepthViews, data_summary, split_train_val
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
+from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
 
 __all__ = [
     "EncoderTaskConfig",
@@ -230,7 +230,7 @@ class ContrastiveEncoder(nn.Module):
 
 # --- the task --------------------------------------------------------------------------------------
 
-class EncoderTask:
+class EncoderTask(Task):
     """InfoNCE loss of a `ContrastiveEncoder` on a batch {rgb (B, 3, S, S), depth (B, S, S) mm}."""
 
     VAL_CELL_SEED = 0
@@ -381,14 +381,19 @@ def train_encoder(
     if init_path is not None and not resume:
         _load_init(model.encoder, init_path)
     history = fit(model, EncoderTask(task_config), train_views, val_views, train_config, out, config,
-                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train encoder")
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train encoder",
+                  weights=[] if init_path is None else [init_path], datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(model, out, history, train_config, config, "bronchopt-encoder-meta/1",
                             counted=model.encoder)
-    save_encoder(model.encoder.cpu(), Path(out) / EXPORT,
-                 meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds")} | {"init": config["init"]})
-    fileio.write_json(Path(out) / META, meta)
+
+    def export() -> None:
+        save_encoder(model.encoder.cpu(), Path(out) / EXPORT,
+                     meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds")} | {"init": config["init"]})
+        fileio.write_json(Path(out) / META, meta)
+
+    on_main(export)
     return meta
 
 

@@ -53,8 +53,8 @@ from bronchopt.geometry.se3 import rotation_angle, translation_distance
 from bronchopt.images import resize_depth, resize_frame, uint8_to_float
 from bronchopt.models.offsetnet import DEFAULT_SIZE, OffsetNet, OffsetNetConfig, save_offsetnet
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
+from bronchopt.train.data import data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
 from bronchopt.losses.pose import PoseLossConfig, pose_loss
 
 __all__ = [
@@ -186,7 +186,7 @@ class OffsetPairs(Dataset):
 
 # --- the task --------------------------------------------------------------------------------------
 
-class OffsetTask:
+class OffsetTask(Task):
     """Loss of OffsetNet on a batch {rgb (B, 3, S, S), view (B, S, S) or (B, 3, S, S), T_gt, T_init (B, 4, 4)}."""
 
     def __init__(self, config: OffsetTaskConfig) -> None:
@@ -263,13 +263,18 @@ def train_offsetnet(
     torch.manual_seed(train_config.seed)
     net = OffsetNet(task_config.net)
     history = fit(net, OffsetTask(task_config), train_pairs, val_pairs, train_config, out, config,
-                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train offsetnet")
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train offsetnet",
+                  datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(net, out, history, train_config, config, "bronchopt-offsetnet-meta/1", size=size)
-    save_offsetnet(net.cpu(), Path(out) / EXPORT,
-                   meta={k: meta[k] for k in ("size", "parameters", "best_epoch", "train_seconds")})
-    fileio.write_json(Path(out) / "offsetnet.json", meta)
+
+    def export() -> None:
+        save_offsetnet(net.cpu(), Path(out) / EXPORT,
+                       meta={k: meta[k] for k in ("size", "parameters", "best_epoch", "train_seconds")})
+        fileio.write_json(Path(out) / "offsetnet.json", meta)
+
+    on_main(export)
     return meta
 
 

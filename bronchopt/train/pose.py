@@ -21,7 +21,7 @@ the render term pulls the pose through the depth's exact pose derivative; `d(T_g
 per pair at dataset build. `render_size = 0` drops the render term.
 
 Run folder (see `train/loop.py`) plus `pose_net.pt` (the best epoch's weights in float16, read by
-`models.pose_net.load_pose_head`; copy it to `bronchopt/weights/` to ship it) and `pose_net.json` (how
+`models.pose_head.load_pose_head`; copy it to `bronchopt/weights/` to ship it) and `pose_net.json` (how
 it was made).
 """
 
@@ -47,12 +47,13 @@ from bronchopt.geometry.se3 import rotation_angle, translation_distance
 from bronchopt.images import depth_to_input, resize_depth, resize_frame, rgb_to_input, uint8_to_float
 from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, load_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
-from bronchopt.models.pose_net import PoseNet, PoseNetConfig, save_pose_head
+from bronchopt.models.pose_head import save_pose_head
+from bronchopt.models.pose_net import FeatureLoop, PoseNet, PoseNetConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
+from bronchopt.train.data import data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
 from bronchopt.losses.pose import PoseLossConfig, pose_sequence_loss
 
 __all__ = ["PoseTaskConfig", "PoseFeaturePairs", "PoseTask", "train_pose", "add_train_pose_parser", "EXPORT",
@@ -204,8 +205,9 @@ class PoseFeaturePairs(Dataset):
 
 # --- the task --------------------------------------------------------------------------------------
 
-class PoseTask:
-    """Loss of a pose head on a batch of `PoseFeaturePairs` items (see the module docstring).
+class PoseTask(Task):
+    """Loss of a pose head on a batch of `PoseFeaturePairs` items (see the module docstring). The model
+    is the head's `FeatureLoop` (or its DDP wrapper): calling it runs the whole refinement loop.
 
     Args:
         config: the task settings.
@@ -223,8 +225,7 @@ class PoseTask:
 
     def loss(self, model: nn.Module, batch: dict, generator: torch.Generator | None) -> StepOutput:
         T_gt, T_init = batch["T_gt"], batch["T_init"]
-        it = model.iterate_features(batch["F_I"].float(), batch["F_d"].float(), batch["depth_init"], T_init,
-                                    self.camera)
+        it = model(batch["F_I"].float(), batch["F_d"].float(), batch["depth_init"], T_init, self.camera)
         depth_pred = depth_true = None
         if self.config.render_size and "depth_gt" in batch:
             depth_pred = self._render(it.poses, batch["case"])
@@ -329,15 +330,21 @@ def train_pose(
               "pairs": {"train": len(train_pairs), "val": len(val_pairs) if val_pairs else 0}}
     torch.manual_seed(train_config.seed)
     net = task_config.build()
-    history = fit(net, task, train_pairs, val_pairs, train_config, out, config, resume=resume,
-                  progress=progress, stop_after_steps=stop_after_steps, desc=f"train pose ({task_config.head})")
+    loop = FeatureLoop(net)  # the head's loop through `forward`, so that DDP can wrap it
+    history = fit(loop, task, train_pairs, val_pairs, train_config, out, config, resume=resume,
+                  progress=progress, stop_after_steps=stop_after_steps, desc=f"train pose ({task_config.head})",
+                  weights=[] if encoder is None else [encoder], datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
-    meta = best_export_meta(net, out, history, train_config, config, "bronchopt-pose-net-meta/1",
+    meta = best_export_meta(loop, out, history, train_config, config, "bronchopt-pose-net-meta/1", counted=net,
                             head=task_config.head, size=task_config.size)
-    save_pose_head(net.cpu(), Path(out) / EXPORT, size=task_config.size,
-                   meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds", "head")})
-    fileio.write_json(Path(out) / "pose_net.json", meta)
+
+    def export() -> None:
+        save_pose_head(net.cpu(), Path(out) / EXPORT, size=task_config.size,
+                       meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds", "head")})
+        fileio.write_json(Path(out) / "pose_net.json", meta)
+
+    on_main(export)
     return meta
 
 

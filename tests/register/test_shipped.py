@@ -21,7 +21,7 @@ def test_every_shipped_file_is_there_and_within_20_mb():
 
 def test_shipped_heads_fit_their_encoders():
     from bronchopt.models.encoder import load_encoder
-    from bronchopt.models.pose_net import load_pose_head
+    from bronchopt.models.pose_head import load_pose_head
 
     for enc_name, heads in (("encoder.pt", ("pose_net.pt", "pose_mlp.pt")),
                             ("encoder_untuned.pt", ("pose_net_untuned.pt", "pose_mlp_untuned.pt"))):

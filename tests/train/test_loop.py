@@ -11,7 +11,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from bronchopt.errors import InputError
-from bronchopt.train.loop import BEST, CHECKPOINT, StepOutput, TrainConfig, fit, load_checkpoint
+from bronchopt.train.loop import BEST, CHECKPOINT, StepOutput, Task, TrainConfig, fit, load_checkpoint
 
 
 class Toy(Dataset):
@@ -29,7 +29,7 @@ class Toy(Dataset):
         return {"x": self.x[i], "y": self.y[i]}
 
 
-class ToyTask:
+class ToyTask(Task):
     """MSE with input jitter from the loop's generator (so its state matters for resumption)."""
 
     def loss(self, model, batch, generator):
@@ -104,3 +104,82 @@ def test_run_folder_errors(tmp_path):
         TrainConfig(epochs=0)
     with pytest.raises(InputError):
         TrainConfig(lr=-1.0)
+
+
+# --- two models, two optimisers: a toy GAN ------------------------------------------------------------
+
+class Real(Dataset):
+    """Samples of N(3, 0.5^2): what the generator should learn to produce."""
+
+    def __init__(self, n: int = 96) -> None:
+        self.x = 3.0 + 0.5 * torch.randn(n, 1, generator=torch.Generator().manual_seed(7))
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"x": self.x[i]}
+
+
+class ToyGAN(Task):
+    """Alternating steps: the discriminator on real vs detached fakes, then the generator against it."""
+
+    def optimisers(self, models, config):
+        return {"g": torch.optim.Adam(models["g"].parameters(), lr=config.lr, betas=(0.5, 0.9)),
+                "d": torch.optim.Adam(models["d"].parameters(), lr=config.lr, betas=(0.5, 0.9))}
+
+    @staticmethod
+    def _fake(models, n, generator):
+        z = torch.randn(n, 2, generator=generator) if generator is not None else torch.ones(n, 2)
+        return models["g"](z)
+
+    def step(self, models, batch, optimisers, ctx):
+        real = batch["x"]
+        bce = nn.functional.binary_cross_entropy_with_logits
+        with ctx.autocast():
+            fake = self._fake(models, len(real), ctx.generator).detach()
+            logits = models["d"](torch.cat([real, fake]))[:, 0]
+            target = torch.cat([torch.ones(len(real)), torch.zeros(len(real))])
+            d_loss = bce(logits, target)
+        ctx.update(d_loss, optimisers["d"])
+        with ctx.autocast():
+            g_loss = bce(models["d"](self._fake(models, len(real), ctx.generator))[:, 0], torch.ones(len(real)))
+        ctx.update(g_loss, optimisers["g"])
+        return StepOutput(loss=g_loss, metrics={"d_loss": float(d_loss.detach())})
+
+    def loss(self, models, batch, generator):
+        fake = self._fake(models, len(batch["x"]), generator)
+        return StepOutput(loss=(fake.mean() - 3.0).abs(), metrics={"fake_mean": float(fake.mean())})
+
+
+def gan_models(seed: int) -> dict:
+    torch.manual_seed(seed)
+    return {"g": nn.Linear(2, 1), "d": nn.Sequential(nn.Linear(1, 16), nn.LeakyReLU(0.2), nn.Linear(16, 1))}
+
+
+def run_gan(tmp, epochs=6, resume=False, stop=None):
+    cfg = TrainConfig(epochs=epochs, batch_size=8, lr=5e-2, warmup_steps=0, schedule="constant", amp=False,
+                      checkpoint_every=0)
+    models = gan_models(0)
+    hist = fit(models, ToyGAN(), Real(), Real(16), cfg, tmp, {"train": asdict(cfg)}, resume=resume, progress=False,
+               stop_after_steps=stop)
+    return hist, models
+
+
+def test_a_two_model_gan_trains_checkpoints_and_resumes(tmp_path):
+    full, m_full = run_gan(tmp_path / "a")
+    assert len(full.step_loss) == 6 * 12
+    start = float(gan_models(0)["g"](torch.ones(1, 2)).detach().mean())
+    # the generator's output (validation: z = 1) moved from its start towards the real mean 3
+    assert abs(full.epochs[-1]["val_fake_mean"] - 3.0) < 0.25 * abs(start - 3.0)
+    assert "train_d_loss" in full.epochs[0]
+    state = load_checkpoint(tmp_path / "a")
+    assert set(state["models"]) == {"g", "d"} and set(state["optimizers"]) == {"g", "d"}
+    part, _ = run_gan(tmp_path / "b", stop=29)  # mid epoch 3
+    assert len(part.step_loss) == 29
+    resumed, m_res = run_gan(tmp_path / "b", resume=True)
+    assert resumed.step_loss == full.step_loss  # bit-identical, both optimisers' states restored
+    for name in ("g", "d"):
+        for a, b in zip(m_full[name].state_dict().values(), m_res[name].state_dict().values()):
+            assert torch.equal(a, b)
+    assert set(load_checkpoint(tmp_path / "b", BEST)["models"]) == {"g", "d"}

@@ -102,7 +102,7 @@ def test_interrupted_run_exports_a_checkpoint_that_reads_back(tiny_depth_data, t
     loaded = load_offsetnet(out / "offsetnet.pt")
     assert loaded.config == TINY and loaded.meta["size"] == SIZE
     ref = OffsetNet(TINY)
-    ref.load_state_dict({k: v.half().float() for k, v in load_checkpoint(out, BEST)["model"].items()})
+    ref.load_state_dict({k: v.half().float() for k, v in load_checkpoint(out, BEST)["models"]["model"].items()})
     batch = batch_of(OffsetPairs([load_dataset(tiny_depth_data)], SIZE), 4)
     with torch.no_grad():
         a = loaded(batch["rgb"], batch["view"], batch["T_init"]).delta

@@ -13,7 +13,8 @@ from bronchopt.images import resize_rgb
 from bronchopt.images import rgb_to_input
 from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
-from bronchopt.models.pose_net import PoseNet, PoseNetConfig, load_pose_head
+from bronchopt.models.pose_head import load_pose_head
+from bronchopt.models.pose_net import FeatureLoop, PoseNet, PoseNetConfig
 from bronchopt.train.loop import TrainConfig
 from bronchopt.train.pose import PoseFeaturePairs, PoseTask, PoseTaskConfig, train_pose
 
@@ -60,7 +61,7 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch(pairs, head):
     task = PoseTask(task_config, pairs.feature_camera, pairs.renderers, pairs.render_camera)
     batch = torch.utils.data.default_collate([pairs[i] for i in range(8)])
     torch.manual_seed(1)
-    net = task_config.build()
+    net = FeatureLoop(task_config.build())
     opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
     first = None
     for _ in range(15):
