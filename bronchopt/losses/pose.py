@@ -50,7 +50,6 @@ from dataclasses import dataclass
 
 import torch
 
-from bronchopt.config import check_keys
 from bronchopt.geometry.se3 import inverse, rotation_angle
 from bronchopt.losses.render import msssim_render_loss
 
@@ -95,9 +94,6 @@ class PoseLossConfig:
         if not 0.0 < self.gamma <= 1.0 or self.direction_tau <= 0 or self.direction_eps <= 0:
             raise ValueError("gamma must be in (0, 1], direction_tau and direction_eps > 0")
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "PoseLossConfig":
-        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)

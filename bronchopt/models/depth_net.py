@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bronchopt.config import check_keys
+from bronchopt.config import from_dict
 from bronchopt.images import resize_map, resize_rgb
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
@@ -96,9 +96,6 @@ class DepthNetConfig:
         if self.size < 2 ** len(self.channels) or self.size % 2 ** len(self.channels):
             raise ValueError(f"size must be a positive multiple of {2 ** len(self.channels)}, got {self.size}")
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "DepthNetConfig":
-        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)
@@ -219,6 +216,6 @@ def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
     """
     path = SHIPPED_CHECKPOINT if path is None else Path(path)
     net, _ = build_from_checkpoint(path, CHECKPOINT_FORMAT, "depth-network", "bronchopt train depth",
-                                   lambda c: DepthNet(DepthNetConfig.from_dict(c)))
+                                   lambda c: DepthNet(from_dict(DepthNetConfig, c)))
     return DepthNetEstimator(net)
 

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bronchopt.config import check_keys
+from bronchopt.config import from_dict
 from bronchopt.errors import InputError
 # The input convention lives in `images`; importable from here too (code written before issue 13 does).
 from bronchopt.images import depth_to_input, rgb_to_input  # noqa: F401
@@ -113,9 +113,6 @@ class EncoderConfig:
             raise InputError(f"unknown encoder preset {name!r}; choose one of {', '.join(ENCODER_PRESETS)}.")
         return replace(ENCODER_PRESETS[name], **overrides)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "EncoderConfig":
-        return cls(**check_keys(cls, d))
 
 
 ENCODER_PRESETS: dict[str, EncoderConfig] = {
@@ -386,5 +383,5 @@ def load_encoder(path: str | Path | None = None) -> BronchoEncoder:
                              f"encoder` and pass its encoder.pt.")
         path = SHIPPED_ENCODER
     encoder, _ = build_from_checkpoint(path, ENCODER_CHECKPOINT_FORMAT, "encoder", "bronchopt train encoder",
-                                       lambda c: BronchoEncoder(EncoderConfig.from_dict(c)))
+                                       lambda c: BronchoEncoder(from_dict(EncoderConfig, c)))
     return encoder

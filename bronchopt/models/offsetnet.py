@@ -24,7 +24,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from bronchopt.config import check_keys
+from bronchopt.config import check_literals, from_dict
 from bronchopt.errors import InputError
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
 from bronchopt.images import depth_to_input, rgb_to_input
@@ -58,8 +58,7 @@ class OffsetNetConfig:
     """std of the last layer's initial weights."""
 
     def __post_init__(self) -> None:
-        if self.view not in ("depth", "rgb"):
-            raise ValueError(f"view must be 'depth' or 'rgb', got {self.view!r}")
+        check_literals(self)
         if not self.widths or any(c < 1 or c % self.groups for c in (*self.widths, self.fused)):
             raise ValueError(f"widths and fused must be positive multiples of groups={self.groups}")
         if min(self.hidden, self.translation_scale, self.rotation_scale, self.head_init_std) <= 0:
@@ -68,12 +67,6 @@ class OffsetNetConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "OffsetNetConfig":
-        d = check_keys(cls, d)
-        if "widths" in d:
-            d["widths"] = tuple(d["widths"])
-        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -171,6 +164,6 @@ def load_offsetnet(path: str | Path | None = None) -> OffsetNet:
                          "`bronchopt train offsetnet` and copy RUN_DIR/offsetnet.pt there.")
     net, payload = build_from_checkpoint(SHIPPED_OFFSETNET if path is None else path, OFFSETNET_FORMAT,
                                          "OffsetNet", "bronchopt train offsetnet",
-                                         lambda c: OffsetNet(OffsetNetConfig.from_dict(c)))
+                                         lambda c: OffsetNet(from_dict(OffsetNetConfig, c)))
     net.meta = payload.get("meta", {})
     return net

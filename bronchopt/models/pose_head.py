@@ -12,6 +12,7 @@ from torch import nn
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, save_checkpoint
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig
+from bronchopt.config import from_dict
 
 __all__ = ["save_pose_head", "load_pose_head", "CHECKPOINT_FORMAT", "SHIPPED_CHECKPOINT"]
 
@@ -34,8 +35,8 @@ def load_pose_head(path: str | Path | None = None) -> tuple[nn.Module, int]:
     """
     def build(c: dict) -> nn.Module:
         if c.get("head") == "mlp":
-            return PoseMLP(PoseMLPConfig.from_dict(c["net"]))
-        return PoseNet(PoseNetConfig.from_dict(c["net"]))
+            return PoseMLP(from_dict(PoseMLPConfig, c["net"]))
+        return PoseNet(from_dict(PoseNetConfig, c["net"]))
 
     path = SHIPPED_CHECKPOINT if path is None else Path(path)
     net, payload = build_from_checkpoint(path, CHECKPOINT_FORMAT, "pose-network", "bronchopt train pose", build)

@@ -24,7 +24,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from bronchopt.config import check_keys
+from bronchopt.config import check_literals
 from bronchopt.errors import InputError
 from bronchopt.models.pose_net import IterativeHead, PoseNetOutput
 from bronchopt.models.warp import WarpConfig
@@ -64,8 +64,7 @@ class PoseMLPConfig:
             raise ValueError("PoseMLPConfig needs positive feature_dim, grid, squeeze, hidden, layers and steps")
         if min(self.translation_scale, self.rotation_scale, self.head_init_std) <= 0:
             raise ValueError("translation_scale, rotation_scale and head_init_std must be > 0")
-        if self.depth_source not in ("warp", "render"):
-            raise ValueError(f"depth_source must be 'warp' or 'render', got {self.depth_source!r}")
+        check_literals(self)
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PoseMLPConfig":
@@ -76,12 +75,6 @@ class PoseMLPConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "PoseMLPConfig":
-        d = check_keys(cls, d)
-        if isinstance(d.get("warp"), dict):
-            d["warp"] = WarpConfig.from_dict(d["warp"])
-        return cls(**d)
 
 
 POSE_MLP_PRESETS: dict[str, PoseMLPConfig] = {

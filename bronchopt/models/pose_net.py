@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bronchopt.config import check_keys
+from bronchopt.config import check_literals
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import se3_exp
@@ -109,8 +109,7 @@ class PoseNetConfig:
             raise ValueError(f"dim must be a multiple of 4 and of heads, got dim={self.dim} heads={self.heads}")
         if min(self.translation_scale, self.rotation_scale, self.head_init_std, self.pe_max_frequency) <= 0:
             raise ValueError("translation_scale, rotation_scale, head_init_std and pe_max_frequency must be > 0")
-        if self.depth_source not in ("warp", "render"):
-            raise ValueError(f"depth_source must be 'warp' or 'render', got {self.depth_source!r}")
+        check_literals(self)
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PoseNetConfig":
@@ -122,12 +121,6 @@ class PoseNetConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "PoseNetConfig":
-        d = check_keys(cls, d)
-        if isinstance(d.get("warp"), dict):
-            d["warp"] = WarpConfig.from_dict(d["warp"])
-        return cls(**d)
 
 
 POSE_NET_PRESETS: dict[str, PoseNetConfig] = {

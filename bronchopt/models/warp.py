@@ -39,7 +39,6 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from bronchopt.config import check_keys
 from bronchopt.geometry.camera import Camera, backproject, project
 from bronchopt.geometry.se3 import inverse, transform_points
 
@@ -67,9 +66,6 @@ class WarpConfig:
         if self.z_sharpness < 0 or not 0.0 < self.min_coverage <= 1.0:
             raise ValueError("z_sharpness must be >= 0 and min_coverage in (0, 1]")
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "WarpConfig":
-        return cls(**check_keys(cls, d))
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,9 @@
     RUN/weights/             the exports under their shipped names (copy them to bronchopt/weights/,
                              or pass --ship)
 
+Under `torchrun --nproc_per_node=N` every training stage runs on N processes (DDP); rank 0 alone builds
+the data, writes the exports and the summary, the other ranks wait for it at each step.
+
 The last phantom seed is the validation case of every task. A stage whose export already exists is
 skipped, so an interrupted run continues with `bronchopt train all --out RUN` (a stage interrupted
 mid-way restarts from its own checkpoint). Never put a real case in the data: the evaluation case
@@ -131,14 +134,19 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     from bronchopt.models.pose_net import PoseNetConfig
     from bronchopt.train.depth import DepthTaskConfig, train_depth
     from bronchopt.train.encoder import EncoderTaskConfig, train_encoder
-    from bronchopt.train.loop import TrainConfig
+    from bronchopt.train.loop import TrainConfig, distributed, on_main
     from bronchopt.train.offsetnet import OffsetTaskConfig, train_offsetnet
     from bronchopt.train.pose import PoseTaskConfig, train_pose
 
     if len(preset.seeds) < 2:
         raise InputError("train all needs at least two phantom seeds (the last one validates).")
+    # Under torchrun every rank runs the training stages together; rank 0 alone builds the data,
+    # writes the summary and copies the weights, and logs.
+    main = distributed()[0] == 0
+    if not main:
+        log = lambda *_: None  # noqa: E731
     out = Path(out)
-    fileio.ensure_writable_dir(out)
+    on_main(lambda: fileio.ensure_writable_dir(out))
     summary_path = out / "train_all.json"
     summary = _read_summary(summary_path) or {"format": "bronchopt-train-all/1", "stages": {}}
     summary["preset"] = asdict(preset)
@@ -146,23 +154,25 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     camera = DEFAULT_CAMERA.resized(preset.image_size, preset.image_size)
     phantom_config = PhantomConfig() if preset.generations is None else PhantomConfig(generations=preset.generations)
 
-    # 1. phantoms, cases, datasets
+    # 1. phantoms, cases, datasets (rank 0; the others wait for them)
     t0 = time.perf_counter()
-    data = []
-    for i, seed in enumerate(preset.seeds):
-        name = f"p{seed}"
-        case, ds = out / "cases" / name, out / "data" / name
-        if not (case / "case.json").is_file():
-            log(f"[train all] phantom {seed}: generate and prepare")
-            nifti, _ = write_phantom(generate_phantom(seed, phantom_config), out / "phantoms" / f"{name}.nii.gz")
-            prepare_case(nifti, case, log=lambda _: None)
-        if not (ds / "dataset.json").is_file():
-            log(f"[train all] phantom {seed}: train-mode dataset")
-            last = i == len(preset.seeds) - 1
-            make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
-                         pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
-                         resume=ds.exists(), progress=progress)
-        data.append(ds)
+    data = [out / "data" / f"p{seed}" for seed in preset.seeds]
+
+    def build_data() -> None:
+        for i, (seed, ds) in enumerate(zip(preset.seeds, data)):
+            case = out / "cases" / f"p{seed}"
+            if not (case / "case.json").is_file():
+                log(f"[train all] phantom {seed}: generate and prepare")
+                nifti, _ = write_phantom(generate_phantom(seed, phantom_config), out / "phantoms" / f"p{seed}.nii.gz")
+                prepare_case(nifti, case, log=lambda _: None)
+            if not (ds / "dataset.json").is_file():
+                log(f"[train all] phantom {seed}: train-mode dataset")
+                last = i == len(preset.seeds) - 1
+                make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
+                             pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
+                             resume=ds.exists(), progress=progress)
+
+    on_main(build_data)
     train_data, val_data = data[:-1], data[-1:]
     stages.setdefault("data", {"seconds": round(time.perf_counter() - t0, 1)})
 
@@ -189,7 +199,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
         save_encoder(BronchoEncoder(enc_config), out / "encoder_untuned.pt",
                      meta={"note": "seeded random initialisation (torch.manual_seed(0)), not trained"})
 
-    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", untuned, log)
+    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", lambda: on_main(untuned), log)
     # 4. OffsetNet
     _stage(stages, "offsetnet", runs / "offsetnet" / "offsetnet.pt",
            lambda: train_offsetnet(train_data, runs / "offsetnet", val=val_data, train_config=cfg("offsetnet"),
@@ -210,9 +220,12 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
                lambda run_name=run_name, encoder=encoder, task=task, key=key: train_pose(
                    train_data, runs / run_name, encoder, val=val_data, train_config=cfg(key), task_config=task,
                    resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress), log)
-        fileio.write_json(summary_path, summary)
+        if main:
+            fileio.write_json(summary_path, summary)
+    if not main:
+        return summary
 
-    # 6. the exports under their shipped names
+    # 6. the exports under their shipped names (rank 0)
     weights = out / "weights"
     weights.mkdir(exist_ok=True)
     for src, name in SHIPPED_NAMES.items():
@@ -261,8 +274,12 @@ def add_train_all_parser(subparsers) -> argparse.ArgumentParser:
 def run_train_all(args: argparse.Namespace) -> None:
     if args.threads < 1 or args.workers < 1:
         raise InputError("--threads and --workers must be at least 1.")
+    from bronchopt.train.loop import distributed
+
     s = train_all(args.out, TRAIN_ALL_PRESETS[args.preset], threads=args.threads, workers=args.workers,
                   dinov3=args.dinov3, ship=args.ship)
+    if distributed()[0] != 0:
+        return
     mb = s["weights_bytes"] / 2 ** 20
     where = s.get("shipped_to", Path(args.out) / "weights")
     print(f"trained every network in {s['train_seconds'] / 60:.1f} min; {mb:.1f} MB of weights -> {where} "

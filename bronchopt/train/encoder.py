@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -65,7 +65,6 @@ import torch
 from torch import nn
 
 from bronchopt import fileio
-from bronchopt.config import check_keys
 from bronchopt.errors import InputError
 from bronchopt.losses.infonce import info_nce, retrieval_accuracy
 from bronchopt.images import depth_to_input, rgb_to_input
@@ -157,13 +156,6 @@ class EncoderTaskConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "EncoderTaskConfig":
-        d = check_keys(cls, d)
-        if "encoder" in d:
-            d["encoder"] = EncoderConfig.from_dict(d["encoder"])
-        tuples = {f.name for f in fields(cls) if str(f.type).startswith("tuple")}
-        return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()})
 
 
 # --- data ------------------------------------------------------------------------------------------

@@ -80,6 +80,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from bronchopt import fileio
+from bronchopt.config import check_literals
 from bronchopt.errors import InputError
 from bronchopt.provenance import provenance, sha256_file
 
@@ -143,8 +144,7 @@ class TrainConfig:
             raise InputError(f"The learning rate must be a positive number, got {self.lr}.")
         if self.weight_decay < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0 or self.workers < 0:
             raise InputError("weight_decay, warmup_steps, checkpoint_every and workers must not be negative.")
-        if self.schedule not in ("cosine", "constant"):
-            raise InputError(f"The schedule must be 'cosine' or 'constant', got {self.schedule!r}.")
+        check_literals(self)
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise InputError(f"grad_clip must be positive or None, got {self.grad_clip}.")
         if self.device not in ("auto", "cpu", "cuda"):

@@ -45,7 +45,6 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from bronchopt import fileio
-from bronchopt.config import check_keys
 from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
@@ -114,17 +113,6 @@ class OffsetTaskConfig:
         d["loss"] = asdict(self.loss)
         return d
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "OffsetTaskConfig":
-        d = check_keys(cls, d)
-        if "net" in d:
-            d["net"] = OffsetNetConfig.from_dict(d["net"])
-        if "loss" in d:
-            d["loss"] = PoseLossConfig.from_dict(d["loss"])
-        for name in ("gain_range", "gamma_range", "channel_gain_range"):
-            if name in d:
-                d[name] = tuple(d[name])
-        return cls(**d)
 
 
 # --- data ------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from bronchopt import fileio
+from bronchopt.config import check_literals
 from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
@@ -86,8 +87,7 @@ class PoseTaskConfig:
     max_pairs_per_case: int = 0
 
     def __post_init__(self) -> None:
-        if self.head not in ("poseopt", "mlp"):
-            raise InputError(f"The pose head must be 'poseopt' or 'mlp', got {self.head!r}.")
+        check_literals(self)
         if self.size < 8 or self.render_size < 0 or self.max_pairs_per_case < 0:
             raise InputError("size must be >= 8, render_size and max_pairs_per_case >= 0.")
         if 0 < self.render_size <= 32:

@@ -21,6 +21,7 @@ from bronchopt.losses.pose import (
     translation_direction_loss,
 )
 from bronchopt.losses.render import ms_ssim_window, normalize_depth_pair
+from bronchopt.config import from_dict
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -203,5 +204,5 @@ def test_config_checks():
     with pytest.raises(ValueError):
         PoseLossConfig(gamma=0.0)
     with pytest.raises(ValueError, match="unknown"):
-        PoseLossConfig.from_dict({"lambda_x": 1.0})
-    assert PoseLossConfig.from_dict({"lambda_tm": 0.2}).lambda_tm == 0.2
+        from_dict(PoseLossConfig, {"lambda_x": 1.0})
+    assert from_dict(PoseLossConfig, {"lambda_tm": 0.2}).lambda_tm == 0.2

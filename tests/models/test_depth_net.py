@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from bronchopt.config import from_dict
 from bronchopt.errors import InputError
 from bronchopt.models.depth_net import (SHIPPED_CHECKPOINT, DepthEstimator, DepthNet, DepthNetConfig,
                                         DepthNetEstimator, load_depth_estimator, parameter_count, save_depth_net)
@@ -42,7 +43,7 @@ def test_forward_output_and_validation():
     with pytest.raises(ValueError):
         DepthNetConfig(size=100)  # not a multiple of 32
     with pytest.raises(ValueError):
-        DepthNetConfig.from_dict({"size": 128, "width": 3})
+        from_dict(DepthNetConfig, {"size": 128, "width": 3})
 
 
 def test_default_size_is_small():

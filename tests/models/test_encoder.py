@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from bronchopt.config import from_dict
 from bronchopt.errors import InputError
 from bronchopt.models.dinov3_keys import dinov3_key_map
 from bronchopt.models.encoder import (
@@ -113,7 +114,7 @@ def test_bad_inputs_are_errors(cpu_net):
     with pytest.raises(InputError, match="unknown encoder preset"):
         EncoderConfig.preset("vitb16")
     with pytest.raises(ValueError, match="unknown EncoderConfig key"):
-        EncoderConfig.from_dict({"dim": 192, "width": 3})
+        from_dict(EncoderConfig, {"dim": 192, "width": 3})
 
 
 # ---------------------------------------------------------------- RoPE

@@ -8,6 +8,7 @@ import torch
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig
 from bronchopt.losses.pose import pose_loss
+from bronchopt.config import from_dict
 from tests.models.test_pose_net import depth_as_rgb, tube_depth, tube_poses
 
 torch.set_num_threads(1)
@@ -75,6 +76,6 @@ def test_bad_inputs_and_config():
     with pytest.raises(ValueError):
         OffsetNetConfig(widths=(30, 64))
     cfg = OffsetNetConfig(view="rgb", widths=(16, 32))
-    assert OffsetNetConfig.from_dict(cfg.to_dict()) == cfg
+    assert from_dict(OffsetNetConfig, cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown"):
-        OffsetNetConfig.from_dict({"width": 3})
+        from_dict(OffsetNetConfig, {"width": 3})

@@ -24,6 +24,7 @@ from bronchopt.models.pose_net import (
 from bronchopt.models.warp import WarpConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.losses.pose import pose_sequence_loss
+from bronchopt.config import from_dict
 
 torch.set_num_threads(1)
 
@@ -86,11 +87,11 @@ def test_presets_and_config_round_trip():
     assert PoseNetConfig.preset("cpu").feature_dim == EncoderConfig.preset("cpu").dim
     assert paper.feature_dim == EncoderConfig.preset("vits16").dim
     cfg = PoseNetConfig.preset("cpu", depth_source="render", warp=WarpConfig(supersample=3))
-    assert PoseNetConfig.from_dict(cfg.to_dict()) == cfg
+    assert from_dict(PoseNetConfig, cfg.to_dict()) == cfg
     with pytest.raises(InputError):
         PoseNetConfig.preset("large")
     with pytest.raises(ValueError, match="unknown"):
-        PoseNetConfig.from_dict({"dims": 3})
+        from_dict(PoseNetConfig, {"dims": 3})
     with pytest.raises(ValueError):
         PoseNetConfig(dim=90, heads=4)
     with pytest.raises(ValueError):

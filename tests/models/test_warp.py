@@ -10,6 +10,7 @@ import torch
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 from bronchopt.geometry.se3 import look_along, se3_exp
 from bronchopt.models.warp import WarpConfig, pixel_to_grid, pool_depth, relative_pose, warp_features
+from bronchopt.config import from_dict
 
 torch.set_num_threads(1)
 
@@ -174,4 +175,4 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError):
         WarpConfig(supersample=0)
     with pytest.raises(ValueError, match="unknown"):
-        WarpConfig.from_dict({"supersampling": 2})
+        from_dict(WarpConfig, {"supersampling": 2})

@@ -14,6 +14,7 @@ from bronchopt.train import augment
 from bronchopt.train.cli import add_train_parser
 from bronchopt.train.encoder import ContrastiveEncoder, ContrastiveViews, EncoderTask, EncoderTaskConfig, train_encoder
 from bronchopt.train.loop import TrainConfig
+from bronchopt.config import from_dict
 
 TINY = EncoderConfig(patch_size=8, dim=32, depth=1, heads=2, n_registers=1, layerscale_init=0.1)
 TASK = EncoderTaskConfig(encoder=TINY, size=32, proj_dim=16, dense_samples=8)
@@ -163,12 +164,12 @@ def test_model_output_shapes():
 
 
 def test_config_round_trip_and_bad_settings():
-    back = EncoderTaskConfig.from_dict(json.loads(json.dumps(TASK.to_dict())))
+    back = from_dict(EncoderTaskConfig, json.loads(json.dumps(TASK.to_dict())))
     assert back == TASK
     with pytest.raises(InputError, match="patch size"):
         EncoderTaskConfig(size=100)
     with pytest.raises(ValueError, match="unknown"):
-        EncoderTaskConfig.from_dict({"sizes": 64})
+        from_dict(EncoderTaskConfig, {"sizes": 64})
 
 
 # --- checkpoint file ------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from bronchopt.train.cli import add_train_parser
 from bronchopt.images import resize_depth
 from bronchopt.train.loop import BEST, TrainConfig, load_checkpoint
 from bronchopt.train.offsetnet import OffsetPairs, OffsetTask, OffsetTaskConfig, train_offsetnet
+from bronchopt.config import from_dict
 
 torch.set_num_threads(1)
 
@@ -95,7 +96,7 @@ def test_interrupted_run_exports_a_checkpoint_that_reads_back(tiny_depth_data, t
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
     assert config["offsetnet"]["size"] == SIZE and config["pairs"] == {"train": 24, "val": 0}
-    assert OffsetTaskConfig.from_dict(config["offsetnet"]) == tiny_task()
+    assert from_dict(OffsetTaskConfig, config["offsetnet"]) == tiny_task()
     assert meta["best_epoch"] == 1 and len(meta["epochs"]) == 1 and meta["size"] == SIZE
     assert json.loads((out / "offsetnet.json").read_text())["parameters"] == meta["parameters"]
 
