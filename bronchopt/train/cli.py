@@ -1,8 +1,8 @@
 """`bronchopt train TASK`: one sub-command per training task, each defined beside its task.
 
 Tasks: `depth` (`train/depth.py`), `encoder` (`train/encoder.py`), `pose` (`train/pose.py`), `offsetnet`
-(`train/offsetnet.py`) and `all` (`train/all.py`: every task in order, from procedural phantoms). A
-task module that is not there yet is simply not offered.
+(`train/offsetnet.py`) and `all` (`train/all.py`: every task in order, from procedural phantoms). Each
+task module is imported when `bronchopt train` is parsed.
 """
 
 from __future__ import annotations
@@ -32,13 +32,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                                             "rendered phantom datasets")
     tasks = p.add_subparsers(dest="task", required=True, metavar="TASK")
     for module, fn in TASK_MODULES.items():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name == module:
-                continue
-            raise
-        getattr(mod, fn)(tasks)
+        getattr(importlib.import_module(module), fn)(tasks)
     return p
 
 
