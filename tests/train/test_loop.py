@@ -63,6 +63,8 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert load_checkpoint(tmp_path / "b")["step_in_epoch"] == 2
     resumed, m_res = run(tmp_path / "b", resume=True)
     assert resumed.step_loss == full.step_loss  # bit-identical
+    calls = json.loads((tmp_path / "b" / "provenance.json").read_text())["calls"]
+    assert [c["resumed"] for c in calls] == [False, True]  # one provenance block per call
     assert [e["val_loss"] for e in resumed.epochs] == [e["val_loss"] for e in full.epochs]
     for a, b in zip(m_full.state_dict().values(), m_res.state_dict().values()):
         assert torch.equal(a, b)

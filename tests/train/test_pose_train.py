@@ -3,6 +3,8 @@ down, a zero MLP head, iterate_features against iterate, the run end to end, and
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -15,6 +17,7 @@ from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_head import load_pose_head
 from bronchopt.models.pose_net import FeatureLoop, PoseNet, PoseNetConfig
+from bronchopt.provenance import sha256_file
 from bronchopt.train.loop import TrainConfig
 from bronchopt.train.pose import PoseFeaturePairs, PoseTask, PoseTaskConfig, train_pose
 
@@ -131,6 +134,13 @@ def test_train_pose_end_to_end_exports_a_loadable_head(tiny_depth_data, encoder_
         net, size = load_pose_head(out / "pose_net.pt")
         assert size == 32 and isinstance(net, PoseNet if head == "poseopt" else PoseMLP)
         assert (out / "loss.png").is_file() and (out / "pose_net.json").is_file()
+        # provenance.json: the config, the encoder's and the dataset's hashes, the code version
+        (call,) = json.loads((out / "provenance.json").read_text())["calls"]
+        assert call["config"] == json.loads((out / "config.json").read_text()) and call["resumed"] is False
+        assert call["weights"] == {str(encoder_file.resolve()): sha256_file(encoder_file)}
+        assert call["datasets"] == [{"path": str((tiny_depth_data / "dataset.json").resolve()),
+                                     "sha256": sha256_file(tiny_depth_data / "dataset.json")}]
+        assert call["code"]["bronchopt"] and "torch" in call["code"]
 
 
 def test_input_errors(tiny_depth_data, encoder_file, tmp_path):
