@@ -20,14 +20,18 @@ depth rendered at the true pose.
     `norm(d) = sigmoid(x / sigma)` (sigma = 1: a factor e^2 ~ 7.4 around the mean depth spans
     0.12..0.88, so the near wall and the far lumen both keep gradient); pixels where a map has no
     surface get 1, "far". Scale invariant and monotone in depth.
-  - `"shared_max"` (pose training). Both maps are metric renders of one mesh, so their depth ratio is
-    information, not a nuisance: both are divided by one shared scale, the largest valid depth of
-    either (detached), and keep their relative scale; no surface becomes 1. Measured on a phantom
-    (`benchmarks/bench_render_norm.py`, BENCHMARKS.md "Architecture (issue 13)"): against a target
-    scaled by 0.5 the `log_sigmoid` loss does not move (exactly 0 at the true pose) while
-    `shared_max` charges the scale; so the refiner, whose target has no scale, needs the former, and
-    pose training, whose target has the true scale, would throw information away with it. The
-    shipped pose weights were trained with `shared_max`.
+  - `"shared_max"` (pose training). Both maps are metric renders of one mesh: both are divided by one
+    shared scale, the largest valid depth of either (detached), and keep their relative scale; no
+    surface becomes 1.
+
+  Measured (`benchmarks/bench_render_norm.py`: phantom 200, 30 centerline poses, 48 px; BENCHMARKS.md
+  "Architecture (issue 13)"): against the true-pose depth scaled by 0.5 or 2, `log_sigmoid` gives
+  exactly 0 and `shared_max` 0.156, more than any pose error below costs, so the refiner, whose
+  target has an unknown scale, must use `log_sigmoid`. At the true scale both see pose errors about
+  equally (1 - MS-SSIM for 1 mm forward 0.013 / 0.012, 1 mm sideways 0.039 / 0.034, 0.1 rad
+  0.073 / 0.079, `log_sigmoid` / `shared_max`), so pose training gains nothing measurable from either;
+  it keeps `shared_max` because the shipped pose weights were trained with it (a switch means
+  retraining them).
 - the window / level rule (`ms_ssim_settings`): the refiner keeps a 7 px window and drops the
   coarsest levels that do not fit its 24-64 px images; pose training keeps all 5 published levels and
   narrows the window instead (largest odd <= 11 that fits, pytorch-msssim's rule), and clamps the

@@ -43,7 +43,7 @@ from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
 from bronchopt.models.depth_net import DepthNet, DepthNetConfig, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
-from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 
 __all__ = [
     "DepthTaskConfig",
@@ -212,6 +212,8 @@ def run_train_depth(args: argparse.Namespace) -> None:
     train_config = loop_config(args)
     meta = train_depth(args.data, args.out, val=args.val, train_config=train_config,
                        task_config=DepthTaskConfig(net=net), resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = f", validation loss {best['val_loss']:.4f} (SI {best['val_si']:.4f})" if best.get("val_loss") is not None else ""
     print(f"trained {meta['parameters']} parameters in {meta['train_seconds']:.0f} s; best epoch "

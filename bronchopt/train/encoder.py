@@ -72,7 +72,7 @@ from bronchopt.models.encoder import ENCODER_PRESETS, BronchoEncoder, EncoderCon
 from bronchopt.train import augment
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
-from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 
 __all__ = [
     "EncoderTaskConfig",
@@ -420,6 +420,8 @@ def run_train_encoder(args: argparse.Namespace) -> None:
     train_config = loop_config(args, DEFAULT_TRAIN)
     meta = train_encoder(args.data, args.out, val=args.val, train_config=train_config, task_config=task_config,
                          init=args.init, resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = (f", validation loss {best['val_loss']:.4f} (RGB-depth top-1 {best['val_top1']:.2f})"
            if best.get("val_loss") is not None else "")

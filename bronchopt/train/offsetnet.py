@@ -53,7 +53,7 @@ from bronchopt.images import resize_depth, resize_frame, uint8_to_float
 from bronchopt.models.offsetnet import DEFAULT_SIZE, OffsetNet, OffsetNetConfig, save_offsetnet
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, dataset_jsons, split_train_val
-from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 from bronchopt.losses.pose import PoseLossConfig, pose_loss
 
 __all__ = [
@@ -293,6 +293,8 @@ def run_train_offsetnet(args: argparse.Namespace) -> None:
     train_config = loop_config(args)
     meta = train_offsetnet(args.data, args.out, val=args.val, train_config=train_config, task_config=task,
                            resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = (f", validation loss {best['val_loss']:.4f} ({best['val_trans_mm']:.2f} mm, {best['val_rot_rad']:.3f} rad)"
            if best.get("val_loss") is not None else "")

@@ -54,7 +54,7 @@ from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import data_summary, dataset_jsons, split_train_val
-from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, fit, on_main
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 from bronchopt.losses.pose import PoseLossConfig, pose_sequence_loss
 
 __all__ = ["PoseTaskConfig", "PoseFeaturePairs", "PoseTask", "train_pose", "add_train_pose_parser", "EXPORT",
@@ -374,6 +374,8 @@ def run_train_pose(args: argparse.Namespace) -> None:
     task = PoseTaskConfig(head=args.head, render_size=args.render_size, max_pairs_per_case=args.max_pairs_per_case)
     meta = train_pose(args.data, args.out, args.encoder, val=args.val, train_config=train_config, task_config=task,
                       resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = (f", validation {best['val_trans_mm']:.2f} mm / {best['val_rot_rad']:.3f} rad"
            if best.get("val_trans_mm") is not None else "")
