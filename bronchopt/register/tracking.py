@@ -1,0 +1,171 @@
+"""Frame-to-frame tracking along a bronchoscopy sequence (`bronchopt track`, DESIGN §5 "Tracking").
+
+Every frame is registered from a prior, the last corrected pose moved by the tracker's relative motion:
+
+    T_prior_k = T_{k-1} · (E_{k-1}^-1 · E_k)                                  (`prior_pose`)
+
+The first frame and every re-anchor start from the tracker pose itself (`T_prior = E_k`). A result is
+*accepted* when the method's confidence is NaN (the method does not judge itself) or at least
+`min_confidence`, its camera centre is inside the lumen (CT SDF < 0), and it moved the pose no more than
+`max_step_mm` / `max_step_rad` from the prior (`max_anchor_mm` / `max_anchor_rad` on anchored frames,
+where the tracker's whole registration error may have to be undone). A rejected frame keeps its prior;
+`reanchor_after` rejected frames in a row make the next frame start from the tracker again.
+
+Optional smoothing (`smoothing="blend"`) pulls each accepted pose towards its prior on SE(3),
+`T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
+tracker's relative motion (which a constant-velocity model would throw away).
+
+The method sees the frame's RGB, the case (CT anatomy) and the prior; the loop never reads the
+sequence's `depths/` or `gt.txt` (`Sequence.gt` is used only by the evaluation, after the loop).
+
+`track-refiner` (the default method) is the DiffRend refiner with a single start: a good prior makes the
+extra starts of `diffrend-best`, which exist to escape wrong basins at large initial errors, unneeded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+
+from bronchopt.errors import InputError
+from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.geometry.se3 import compose, inverse, se3_exp, se3_log
+from bronchopt.register.base import Frame, Method, check_result, register_method
+
+DEFAULT_METHOD = "track-refiner"
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Settings of the track loop (module docstring). Chosen on phantom sequences only."""
+
+    min_confidence: float = 0.5
+    """a result with confidence below this keeps the prior (NaN confidence is accepted)."""
+    reanchor_after: int = 5
+    """this many rejected frames in a row re-anchor the next frame to the tracker."""
+    max_step_mm: float = 3.0
+    """largest accepted correction of the prior's camera centre (mm) on a non-anchored frame."""
+    max_step_rad: float = 0.15
+    """largest accepted rotation of the prior (rad) on a non-anchored frame."""
+    max_anchor_mm: float = 15.0
+    """largest accepted correction on an anchored frame (first frame, re-anchor)."""
+    max_anchor_rad: float = 0.4
+    """largest accepted rotation on an anchored frame."""
+    smoothing: Literal["none", "blend"] = "none"
+    """`blend`: pull the accepted pose towards the prior by `smoothing_gain` on SE(3)."""
+    smoothing_gain: float = 0.3
+    """0 = no smoothing, 1 = the prior only."""
+
+    def __post_init__(self) -> None:
+        if self.smoothing not in ("none", "blend"):
+            raise ValueError(f"smoothing must be 'none' or 'blend', got {self.smoothing!r}")
+        if not 0.0 <= self.smoothing_gain <= 1.0:
+            raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
+        if self.reanchor_after < 1:
+            raise ValueError("reanchor_after must be at least 1")
+
+
+def prior_pose(T_prev: np.ndarray, E_prev: np.ndarray, E_cur: np.ndarray) -> np.ndarray:
+    """`T_prev · (E_prev^-1 · E_cur)` (4, 4): the last corrected pose moved by the tracker's motion."""
+    T = [torch.as_tensor(np.asarray(a, dtype=np.float64)) for a in (T_prev, E_prev, E_cur)]
+    return compose(T[0], compose(inverse(T[1]), T[2])).numpy()
+
+
+def blend_toward(T: np.ndarray, T_target: np.ndarray, gain: float) -> np.ndarray:
+    """`T · exp(gain · log(T^-1 · T_target))` (4, 4): the SE(3) geodesic from T (gain 0) to T_target (1)."""
+    Tt, Tg = torch.as_tensor(T, dtype=torch.float64), torch.as_tensor(T_target, dtype=torch.float64)
+    return compose(Tt, se3_exp(gain * se3_log(compose(inverse(Tt), Tg)))).numpy()
+
+
+@dataclass
+class TrackRecord:
+    """One frame of a track: its prior, the method's answer, what the loop kept."""
+
+    t: float
+    prior: np.ndarray
+    registered: np.ndarray
+    pose: np.ndarray
+    confidence: float
+    accepted: bool
+    anchored: bool
+    reason: str
+    ms: float
+    timings: dict
+
+
+def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker: np.ndarray, case, camera,
+                 method: Method, method_name: str, config: TrackingConfig = TrackingConfig(),
+                 progress: Callable[[int], None] | None = None) -> list[TrackRecord]:
+    """Run the track loop.
+
+    Args:
+        frames: k -> (H, W, 3) uint8 RGB of frame k.
+        times: (N,) s.
+        tracker: (N, 4, 4) tracked T_world_cam (mm).
+        case: the `Case` (CT anatomy) the method registers to.
+        camera: the frames' intrinsics.
+        method: a registration method (`base.Method`); an oracle method is refused.
+    Returns:
+        one `TrackRecord` per frame.
+    """
+    if getattr(method, "needs_true_depth", False):
+        raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
+    records: list[TrackRecord] = []
+    rejected_run = 0
+    for k in range(len(times)):
+        anchored = k == 0 or rejected_run >= config.reanchor_after
+        if anchored:
+            rejected_run = 0
+        prior = tracker[k].copy() if anchored else prior_pose(records[-1].pose, tracker[k - 1], tracker[k])
+        t0 = time.perf_counter()
+        rgb = frames(k)
+        t1 = time.perf_counter()
+        result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
+                              method_name)
+        t2 = time.perf_counter()
+        dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
+        lim_t, lim_r = ((config.max_anchor_mm, config.max_anchor_rad) if anchored
+                        else (config.max_step_mm, config.max_step_rad))
+        conf = float(result.confidence)
+        if not (math.isnan(conf) or conf >= config.min_confidence):
+            reason = "low confidence"
+        elif float(case.sdf.sample(result.pose[:3, 3])) >= 0:
+            reason = "outside the lumen"
+        elif dt > lim_t or dr > lim_r:
+            reason = "step too large"
+        else:
+            reason = ""
+        accepted = not reason
+        if accepted:
+            pose = result.pose if config.smoothing == "none" or anchored else \
+                blend_toward(result.pose, prior, config.smoothing_gain)
+            rejected_run = 0
+        else:
+            pose = prior
+            rejected_run += 1
+        timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
+        records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
+                                   confidence=conf, accepted=accepted, anchored=anchored, reason=reason,
+                                   ms=1000.0 * (time.perf_counter() - t0), timings=timings))
+        if progress is not None:
+            progress(k)
+    return records
+
+
+def track_refiner():
+    """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior).
+
+    The one place the tracking default is built; adapt it here when the refiner's API changes."""
+    from bronchopt.register.diffrend import DiffRendMethod
+    from bronchopt.register.refiner import RefinerConfig
+
+    return DiffRendMethod(RefinerConfig(start_angles_rad=(), sizes=(24, 64), steps=(4, 4)), depth="estimate")
+
+
+register_method(DEFAULT_METHOD, track_refiner)
+

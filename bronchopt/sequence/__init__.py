@@ -1,0 +1,2 @@
+"""Bronchoscope video sequences: simulated fly-ins with a drifting tracker, imported real video, and the
+sequence folder format (DESIGN §4)."""
