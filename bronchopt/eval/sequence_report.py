@@ -34,6 +34,7 @@ from bronchopt.eval.figures import _CONTOUR_QUANTILES, si_error_map
 from bronchopt.eval.metrics import in_lumen, rotation_error_rad, translation_error_mm
 from bronchopt.eval.sequence_metrics import (depth_agreement, depth_agreement_frame, nearest_branch,
                                              trajectory_metrics)
+from bronchopt.geometry.camera import Camera
 from bronchopt.images import rgb_to_tensor
 
 _RED, _GREEN = np.array([255, 60, 40], np.uint8), np.array([60, 255, 90], np.uint8)
@@ -86,7 +87,7 @@ def overlay_frame(rgb: np.ndarray, d_tracker: np.ndarray, d_corrected: np.ndarra
 def depth_pass(seq, tracker: np.ndarray, corrected: np.ndarray, case, stride: int = 1,
                video_path: Path | None = None, estimator=None, progress=None) -> dict:
     """Render both trajectories every `stride` frames, compare with the estimated depth (DS/NC/SI) and
-    write the overlay video; returns `{"tracker": [per-frame dict], "corrected": [...], "frames": [k]}`."""
+    write the overlay video (DS/NC/SI on every second pixel); returns `{"tracker": [per-frame dict], "corrected": [...], "frames": [k]}`."""
     from bronchopt.render.raycast import Raycaster
     from bronchopt.sequence.io import VideoWriter
 
@@ -96,6 +97,9 @@ def depth_pass(seq, tracker: np.ndarray, corrected: np.ndarray, case, stride: in
         estimator = load_depth_estimator()
     raycaster = Raycaster.from_mesh(case.mesh, robust=False)
     cam = seq.camera
+    # DS/NC/SI on every second pixel (4x cheaper; the subsampled grid keeps its exact intrinsics).
+    sub = Camera(width=(cam.width + 1) // 2, height=(cam.height + 1) // 2, fx=cam.fx / 2, fy=cam.fy / 2,
+                 cx=cam.cx / 2, cy=cam.cy / 2)
     out = {"tracker": [], "corrected": [], "frames": []}
     writer = VideoWriter(video_path, fps=seq.meta.get("fps", 30.0) / stride) if video_path is not None else None
     try:
@@ -108,8 +112,8 @@ def depth_pass(seq, tracker: np.ndarray, corrected: np.ndarray, case, stride: in
                                                         mode="bilinear", align_corners=False)[0, 0]
             d_est = d_est.numpy()
             depth = raycaster.cast(np.stack([tracker[k], corrected[k]]), cam).depth.numpy()
-            out["tracker"].append(depth_agreement_frame(depth[0], d_est, cam))
-            out["corrected"].append(depth_agreement_frame(depth[1], d_est, cam))
+            out["tracker"].append(depth_agreement_frame(depth[0, ::2, ::2], d_est[::2, ::2], sub))
+            out["corrected"].append(depth_agreement_frame(depth[1, ::2, ::2], d_est[::2, ::2], sub))
             out["frames"].append(k)
             if writer is not None:
                 writer.write(overlay_frame(rgb, depth[0], depth[1], d_est))
