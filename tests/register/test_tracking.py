@@ -1,0 +1,101 @@
+"""The track loop: the prior composition, acceptance gates, re-anchoring and smoothing, with fake methods."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from bronchopt.errors import InputError
+from bronchopt.geometry.se3 import look_along
+from bronchopt.register.base import RegistrationResult
+from bronchopt.register.tracking import TrackingConfig, blend_toward, prior_pose, track_frames
+
+
+def _pose(rotvec, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def test_prior_composition_on_known_poses():
+    E_prev, E_cur = _pose([0.1, 0.2, -0.3], [5, 1, 2]), _pose([0.15, 0.1, -0.2], [6, 2, 1])
+    # with no correction so far the prior is the tracker pose itself
+    assert np.allclose(prior_pose(E_prev, E_prev, E_cur), E_cur)
+    # a rigid world correction C of the previous pose carries over: T_prev = C E_prev -> prior = C E_cur
+    C = _pose([0.0, 0.05, 0.02], [-2, 0.5, 1])
+    assert np.allclose(prior_pose(C @ E_prev, E_prev, E_cur), C @ E_cur)
+    # the explicit formula T_prev (E_prev^-1 E_cur)
+    T_prev = _pose([0.3, 0, 0], [1, 1, 1])
+    assert np.allclose(prior_pose(T_prev, E_prev, E_cur), T_prev @ np.linalg.inv(E_prev) @ E_cur)
+
+
+def test_blend_toward_is_the_geodesic():
+    A, B = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0.4], [2, 0, 0])
+    assert np.allclose(blend_toward(A, B, 0.0), A) and np.allclose(blend_toward(A, B, 1.0), B)
+    M = blend_toward(A, B, 0.5)
+    assert np.allclose(Rotation.from_matrix(M[:3, :3]).as_rotvec(), [0, 0, 0.2])
+
+
+class _Shift:
+    """Moves the prior by `shift` mm along world x and reports `confidence`."""
+
+    def __init__(self, shift=0.0, confidence=float("nan")):
+        self.shift, self.confidence, self.inits = shift, confidence, []
+
+    def register(self, frame, case, T_init, camera):
+        self.inits.append(T_init.copy())
+        T = T_init.copy()
+        T[0, 3] += self.shift
+        return RegistrationResult(pose=T, trajectory=np.stack([T_init, T]), confidence=self.confidence)
+
+
+def _line(case, n):
+    b = max(case.tree.branches, key=lambda b: b.length)
+    p = b.points[2:2 + n] if len(b.points) >= n + 2 else np.repeat(b.points[2:3], n, 0)
+    fwd = torch.tensor(b.points[-1] - b.points[0])
+    return np.stack([look_along(torch.tensor(q), fwd).numpy() for q in p])
+
+
+def _run(case, camera, method, n=12, config=TrackingConfig()):
+    E = _line(case, n)
+    rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
+    return E, track_frames(lambda k: rgb, np.arange(n) / 10.0, E, case, camera, method, "fake", config)
+
+
+def test_first_frame_from_the_tracker_then_the_prior(small_case, camera):
+    m = _Shift(shift=0.2)
+    E, recs = _run(small_case, camera, m)
+    assert np.allclose(m.inits[0], E[0]) and recs[0].anchored
+    for k in range(1, len(E)):  # each prior is the last corrected pose moved by the tracker's motion
+        assert np.allclose(m.inits[k], prior_pose(recs[k - 1].pose, E[k - 1], E[k]))
+        assert recs[k].accepted and not recs[k].anchored
+    assert np.allclose(recs[-1].pose[0, 3] - E[-1][0, 3], 0.2 * len(E))  # corrections accumulate
+
+
+def test_low_confidence_keeps_the_prior_and_reanchors(small_case, camera):
+    m = _Shift(shift=0.5, confidence=0.1)
+    E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4))
+    assert not any(r.accepted for r in recs) and all(r.reason == "low confidence" for r in recs)
+    assert [k for k, r in enumerate(recs) if r.anchored] == [0, 4, 8]
+    assert all(np.allclose(r.pose, E[k]) for k, r in enumerate(recs))  # the tracker's motion only
+
+
+def test_large_steps_are_refused(small_case, camera):
+    _, recs = _run(small_case, camera, _Shift(shift=5.0), n=4, config=TrackingConfig(max_anchor_mm=6.0))
+    assert recs[0].accepted and [r.reason for r in recs[1:]] == ["step too large"] * 3
+
+
+def test_smoothing_pulls_towards_the_prior(small_case, camera):
+    _, recs = _run(small_case, camera, _Shift(shift=1.0), n=3, config=TrackingConfig(smoothing="blend",
+                                                                                     smoothing_gain=0.5))
+    assert np.allclose(recs[1].pose[0, 3] - recs[1].prior[0, 3], 0.5)
+
+
+def test_oracle_methods_are_refused(small_case, camera):
+    m = _Shift()
+    m.needs_true_depth = True
+    with pytest.raises(InputError):
+        _run(small_case, camera, m, n=2)

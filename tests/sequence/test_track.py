@@ -1,0 +1,83 @@
+"""simulate -> track end to end on a small phantom, the outputs, an independent ATE, and that the method never
+reads the true depth or the ground truth."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from bronchopt.cli import main
+from bronchopt.images import write_depth_png
+from bronchopt.sequence.cli import track_sequence
+from bronchopt.sequence.io import read_video
+
+
+@pytest.fixture(scope="module")
+def tracked(small_sequence, tmp_path_factory):
+    out = tmp_path_factory.mktemp("track") / "out"
+    return out, track_sequence(small_sequence, "track-refiner", out, progress=False)
+
+
+def _tum_xyz(path) -> tuple[np.ndarray, np.ndarray]:
+    """Plain parse of a TUM file, independent of bronchopt's reader: (t, xyz)."""
+    a = np.loadtxt(path, comments="#")
+    return a[:, 0], a[:, 1:4]
+
+
+def test_outputs_and_the_correction(tracked, small_sequence):
+    out, s = tracked
+    for name in ("poses.txt", "frames.csv", "summary.json", "summary.md", "overlay.mp4", "trajectory.png",
+                 "errors.png"):
+        assert (out / name).is_file(), name
+    assert s["frames"] == 16 and s["method"] == "track-refiner"
+    assert s["corrected"]["ate_mm"]["rmse"] < s["tracker"]["ate_mm"]["rmse"]
+    assert s["corrected"]["in_lumen"] == 1.0
+    assert s["depth_agreement"]["corrected"]["si"] < s["depth_agreement"]["tracker"]["si"]
+    assert s["provenance"]["dataset"]["sha256"]
+    lines = (out / "frames.csv").read_text().splitlines()
+    assert len(lines) == 17 and lines[0].startswith("frame,t,confidence,accepted,anchored")
+    frames, _ = read_video(out / "overlay.mp4")
+    assert len(frames) == 16 and frames[0].shape == (64, 128, 3)
+
+
+def test_ate_agrees_with_an_independent_computation(tracked, small_sequence):
+    """What `evo_ape tum gt.txt poses.txt` computes (no alignment, translation part), from the files alone."""
+    out, s = tracked
+    t_gt, gt = _tum_xyz(small_sequence / "gt.txt")
+    t_est, est = _tum_xyz(out / "poses.txt")
+    assert np.allclose(t_gt, t_est)
+    rmse = float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
+    assert abs(rmse - s["corrected"]["ate_mm"]["rmse"]) < 1e-3
+
+
+def test_scrambled_depths_and_truth_give_identical_poses(tracked, small_sequence, tmp_path):
+    seq = tmp_path / "scrambled"
+    shutil.copytree(small_sequence, seq)
+    rng = np.random.default_rng(0)
+    for p in (seq / "depths").iterdir():
+        write_depth_png(p, rng.uniform(1, 50, size=(64, 64)))
+    text = (seq / "gt.txt").read_text().splitlines()
+    body = [ln.split() for ln in text if not ln.startswith("#")]
+    (seq / "gt.txt").write_text("\n".join(" ".join([b[0]] + [f"{float(v) + 3.0:.6f}" for v in b[1:4]] + b[4:])
+                                          for b in body) + "\n")
+    out = tmp_path / "out"
+    s = track_sequence(seq, "track-refiner", out, progress=False)
+    assert (out / "poses.txt").read_text() == (tracked[0] / "poses.txt").read_text()
+    assert s["corrected"]["ate_mm"]["rmse"] != tracked[1]["corrected"]["ate_mm"]["rmse"]
+
+
+def test_compare_and_cli_errors(tracked, small_sequence, tmp_path, capsys):
+    out, _ = tracked
+    assert main(["track", "--compare", str(out), str(out), "--out", str(tmp_path / "cmp.md")]) == 0
+    table = (tmp_path / "cmp.md").read_text()
+    assert table.count("track-refiner") == 2
+    assert main(["track", "--compare", str(tmp_path)]) == 2
+    assert "summary.json is missing" in capsys.readouterr().err
+    assert main(["track", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["track", str(small_sequence), "--out", str(tmp_path / "o2"), "--method", "no-such-method"]) == 2
+    assert "Unknown method" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o2").exists()
+    assert json.loads((out / "summary.json").read_text())["format"] == "bronchopt-track/1"
