@@ -4,6 +4,9 @@
    bronchoscope down the main path and write a contact sheet of what it sees (RGB | depth | normals).
 2. Benchmark: render a benchmark dataset on the phantom (ground-truth poses every 5 mm on every branch,
    perturbed initial poses in three levels), evaluate the registration methods on it and print the table.
+3. Video navigation: simulate a 10 s bronchoscopy sequence with a drifting EM tracker on the phantom
+   (10 fps, to keep the demo near three minutes), track it with the default method and print the
+   tracker's and the corrected trajectory's ATE.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from bronchopt.render.raycast import Raycaster
 DEMO_METHODS = ("init", "offsetnet", "diffrend", "diffrend-best", "bronchopt")
 # Pairs in the demo benchmark (spread evenly over the tree), so the demo stays near three minutes.
 DEMO_PAIRS = 150
+# The demo's video: seconds and frames per second (100 frames: about 30 s to simulate and track).
+DEMO_SEQUENCE = (10.0, 10.0)
 
 
 def flythrough_poses(tree: AirwayTree, n_views: int = 8, start_mm: float = 15.0,
@@ -103,23 +108,23 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    print(f"[1/5] growing phantom patient seed {seed} (Kitaoka rules, 6 generations, 0.5 mm voxels)")
+    print(f"[1/6] growing phantom patient seed {seed} (Kitaoka rules, 6 generations, 0.5 mm voxels)")
     nifti, truth = write_phantom(generate_phantom(seed), out / "phantom" / "airway.nii.gz")
 
     case_dir = out / f"phantom{seed}"
-    print(f"[2/5] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
+    print(f"[2/6] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
     info = prepare_case(nifti, case_dir, log=lambda *a, **k: None)
     counts, checks = info["counts"], info["checks"]
     print(f"      {counts['branches']} branches, {counts['mesh_faces']} faces, trachea "
           f"{checks['trachea_width_mm']} mm wide, {sum(info['timings'].values()):.0f} s")
 
     sheet = out / "flythrough.png"
-    print(f"[3/5] rendering a fly-through of 8 views along the main path")
+    print(f"[3/6] rendering a fly-through of 8 views along the main path")
     poses = render_contact_sheet(case_dir, sheet, seed=seed)
     write_tum(out / "flythrough_poses.txt", np.arange(len(poses)), np.stack(poses))
 
     bench = out / "benchmark"
-    print(f"[4/5] rendering a benchmark on the phantom -> {bench}")
+    print(f"[4/6] rendering a benchmark on the phantom -> {bench}")
     if bench.exists():
         shutil.rmtree(bench)
     meta = make_dataset([case_dir], bench, mode="benchmark", seed=seed, workers=2, pairs_per_case=DEMO_PAIRS)
@@ -129,9 +134,10 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     results = {}
     for k, method in enumerate(DEMO_METHODS):
         results[method] = out / "results" / method
-        print(f"[5/5] evaluating `{method}` ({k + 1}/{len(DEMO_METHODS)}) -> {results[method]}")
+        print(f"[5/6] evaluating `{method}` ({k + 1}/{len(DEMO_METHODS)}) -> {results[method]}")
         evaluate(bench, method, results[method], workers=2)
     summaries = [load_summary(r) for r in results.values()]
+    track = run_sequence_stage(out, case_dir, seed)
     write_text(out / "comparison.md", comparison_markdown(summaries, title="Demo: phantom benchmark"))
     print("\nAll pairs (means; the pose errors ± std; rates in %):\n" + text_table(summaries) + "\n")
 
@@ -147,4 +153,28 @@ def run_demo(out: Path, seed: int = 0) -> Path:
     for method, r in results.items():
         print(f"  {method}: {r}/summary.md, figures in {r}/figures/ (pairs.png, errors.png)")
     print(f"  side-by-side table: {out / 'comparison.md'}")
+    print(f"  video navigation: tracker ATE {track['tracker']['ate_mm']['rmse']:.2f} mm -> corrected "
+          f"{track['corrected']['ate_mm']['rmse']:.2f} mm; overlay video {out / 'track' / 'overlay.mp4'}, "
+          f"summary {out / 'track' / 'summary.md'}, sequence {out / 'sequence'}")
     return sheet
+
+
+def run_sequence_stage(out: Path, case_dir: Path, seed: int) -> dict:
+    """Simulate the demo's sequence on the case and track it with the default method; returns the
+    tracking summary."""
+    from bronchopt.register.tracking import DEFAULT_METHOD
+    from bronchopt.sequence.cli import track_sequence
+    from bronchopt.sequence.simulate import SequenceConfig, simulate_sequence
+
+    seconds, fps = DEMO_SEQUENCE
+    seq, track = out / "sequence", out / "track"
+    print(f"[6/6] simulating a {seconds:g} s bronchoscopy video at {fps:g} fps with a drifting EM tracker -> {seq}, "
+          f"tracking it with `{DEFAULT_METHOD}` -> {track}")
+    for folder in (seq, track):
+        if folder.exists():
+            shutil.rmtree(folder)
+    simulate_sequence(case_dir, seq, SequenceConfig(seed=seed, seconds=seconds, fps=fps))
+    s = track_sequence(seq, DEFAULT_METHOD, track)
+    print(f"      tracker ATE {s['tracker']['ate_mm']['rmse']:.2f} mm -> corrected {s['corrected']['ate_mm']['rmse']:.2f} "
+          f"mm (max {s['corrected']['ate_mm']['max']:.2f} mm), {s['timing']['fps']:.1f} frames/s")
+    return s

@@ -12,7 +12,9 @@
                      `g - mean(g)`, `g = log d(corrected) - log d_est` (blue: rendered too near, red: too
                      far), as in the paper's qualitative figure
     trajectory.png   the centerline tree with the ground truth (if known), tracker and corrected paths
-    errors.png       translation and rotation error over time (with ground truth), else DS over time
+    errors.png       translation and rotation error over time (with ground truth), else the confidence
+    corrected.mrk.json, tracker.mrk.json, gt.mrk.json   the trajectories as 3D Slicer curves (RAS,
+                     `sequence/slicer.py`)
 
 `d_est` is the frame's depth from the packaged monocular estimator (relative depth: DS, NC and SI are
 invariant to its scale), used only here, to judge the trajectories without ground truth.

@@ -40,6 +40,7 @@ def track_sequence(seq_dir: str | Path, method_name: str, out: str | Path, confi
     from bronchopt.register.base import make_method
     from bronchopt.register.tracking import TrackingConfig, track_frames
     from bronchopt.sequence.io import read_sequence, staged_folder
+    from bronchopt.sequence.slicer import write_markups_curve
 
     config = config or TrackingConfig()
     if overlay_stride < 1:
@@ -71,6 +72,10 @@ def track_sequence(seq_dir: str | Path, method_name: str, out: str | Path, confi
                                                weights=info.get("weights", []), dataset_json=seq.root / "sequence.json")
             fileio.write_text(tmp / "frames.csv", frames_table(records, seq, case, depth))
             write_figures(tmp, seq, records, case)
+            write_markups_curve(tmp / "corrected.mrk.json", P[:, :3, 3], seq.times, "corrected", (0.2, 0.9, 0.3))
+            write_markups_curve(tmp / "tracker.mrk.json", seq.tracker[:, :3, 3], seq.times, "tracker", (0.9, 0.2, 0.2))
+            if seq.gt is not None:
+                write_markups_curve(tmp / "gt.mrk.json", seq.gt[:, :3, 3], seq.times, "ground truth", (0.1, 0.1, 0.1))
             fileio.write_json(tmp / "summary.json", summary)
             fileio.write_text(tmp / "summary.md", summary_markdown(summary))
     finally:
@@ -105,7 +110,8 @@ def _run_track(args: argparse.Namespace) -> None:
         line += (f"; ATE tracker {s['tracker']['ate_mm']['rmse']:.2f} mm -> corrected "
                  f"{s['corrected']['ate_mm']['rmse']:.2f} mm (max {s['corrected']['ate_mm']['max']:.2f} mm)")
     print(line)
-    print(f"results: {args.out}/summary.md, poses.txt, frames.csv, overlay.mp4, trajectory.png, errors.png")
+    print(f"results: {args.out}/summary.md, poses.txt, frames.csv, overlay.mp4, trajectory.png, errors.png, "
+          f"*.mrk.json (3D Slicer curves, RAS)")
 
 
 def _run_import(args: argparse.Namespace) -> None:

@@ -95,3 +95,13 @@ def test_cli_refuses_a_non_empty_output(seq_case_dir, tmp_path, capsys):
     assert main(["simulate-sequence", str(seq_case_dir), "--out", str(tmp_path / "out"), "--seconds", "1"]) == 2
     assert "not an empty folder" in capsys.readouterr().err
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["keep.txt"]
+
+
+def test_markups_curve_thins_and_keeps_the_ends():
+    from bronchopt.sequence.slicer import markups_curve
+
+    p = np.stack([np.arange(1000.0), np.zeros(1000), np.zeros(1000)], 1)
+    pts = markups_curve(p, np.arange(1000) / 30, "x", max_points=50)["markups"][0]["controlPoints"]
+    assert len(pts) == 50 and pts[0]["position"][0] == 0.0 and pts[-1]["position"][0] == 999.0
+    with pytest.raises(ValueError):
+        markups_curve(p, np.arange(3), "x")

@@ -81,3 +81,15 @@ def test_compare_and_cli_errors(tracked, small_sequence, tmp_path, capsys):
     assert "Unknown method" in capsys.readouterr().err
     assert not (tmp_path / "o").exists() and not (tmp_path / "o2").exists()
     assert json.loads((out / "summary.json").read_text())["format"] == "bronchopt-track/1"
+
+
+def test_slicer_curves(tracked, small_sequence):
+    out, _ = tracked
+    m = json.loads((out / "corrected.mrk.json").read_text())
+    curve = m["markups"][0]
+    assert m["@schema"].endswith("markups-schema-v1.0.3.json#")
+    assert curve["type"] == "Curve" and curve["coordinateSystem"] == "RAS" and curve["coordinateUnits"] == "mm"
+    _, est = _tum_xyz(out / "poses.txt")
+    assert len(curve["controlPoints"]) == 16
+    assert np.allclose(curve["controlPoints"][-1]["position"], est[-1], atol=1e-3)
+    assert (out / "tracker.mrk.json").is_file() and (out / "gt.mrk.json").is_file()
