@@ -11,7 +11,7 @@ The first frame and every re-anchor start from the tracker pose itself (`T_prior
 where the tracker's whole registration error may have to be undone). A rejected frame keeps its prior;
 `reanchor_after` rejected frames in a row make the next frame start from the tracker again.
 
-Optional smoothing (`smoothing="blend"`) pulls each accepted pose towards its prior on SE(3),
+Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
 `T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
 tracker's relative motion (which a constant-velocity model would throw away).
 
@@ -19,7 +19,9 @@ The method sees the frame's RGB, the case (CT anatomy) and the prior; the loop n
 sequence's `depths/` or `gt.txt` (`Sequence.gt` is used only by the evaluation, after the loop).
 
 `track-refiner` (the default method) is the DiffRend refiner with a single start: a good prior makes the
-extra starts of `diffrend-best`, which exist to escape wrong basins at large initial errors, unneeded.
+extra starts of `diffrend-best`, which exist to escape wrong basins at large initial errors, unneeded
+(phantom sequences: ATE 1.13 / 1.19 mm from one start against 1.15 / 1.04 mm from nine, at 2.4x the
+speed; `benchmarks/bench_tracking.py`).
 """
 
 from __future__ import annotations
@@ -56,8 +58,11 @@ class TrackingConfig:
     """largest accepted correction on an anchored frame (first frame, re-anchor)."""
     max_anchor_rad: float = 0.4
     """largest accepted rotation on an anchored frame."""
-    smoothing: Literal["none", "blend"] = "none"
-    """`blend`: pull the accepted pose towards the prior by `smoothing_gain` on SE(3)."""
+    smoothing: Literal["none", "blend"] = "blend"
+    """`blend`: pull the accepted pose towards the prior by `smoothing_gain` on SE(3). It pays on the
+    phantom sequences (`benchmarks/bench_tracking.py`, ph100 seeds 1 and 7 at 15 fps: ATE 1.13 -> 1.09
+    and 1.19 -> 1.10 mm, max 3.81 -> 3.66 and 3.23 -> 2.73 mm, rotation 0.040 -> 0.038 and 0.054 ->
+    0.049 rad), so it is the default."""
     smoothing_gain: float = 0.3
     """0 = no smoothing, 1 = the prior only."""
 

@@ -149,8 +149,8 @@ def add_sequence_parsers(subparsers) -> None:
     p.add_argument("sequence", type=Path, nargs="?", metavar="SEQ", help="sequence folder")
     p.add_argument("--method", help="registration method (default track-refiner; as in evaluate)")
     p.add_argument("--out", type=Path, help="results folder (with --compare: optional markdown file)")
-    p.add_argument("--smoothing", choices=("none", "blend"), default="none",
-                   help="SE(3) smoothing towards the prior (default none)")
+    p.add_argument("--smoothing", choices=("none", "blend"), default="blend",
+                   help="SE(3) smoothing of each accepted pose towards its prior (default blend)")
     p.add_argument("--min-confidence", type=float, default=0.5, help="confidence below which a frame keeps its prior")
     p.add_argument("--reanchor-after", type=int, default=5, help="rejected frames in a row before re-anchoring")
     p.add_argument("--overlay-stride", type=int, default=1, help="overlay and DS/NC/SI on every n-th frame")

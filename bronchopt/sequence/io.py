@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ def staged_folder(out: str | Path) -> Iterator[Path]:
         raise InputError(f"{out}: the output exists and is not an empty folder; choose a new --out.")
     fileio.ensure_writable_dir(out.parent, "parent folder of the output")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~fileio._umask())  # mkdtemp makes it private; the result is an ordinary folder
     try:
         yield tmp
         if out.exists():

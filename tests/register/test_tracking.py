@@ -59,7 +59,7 @@ def _line(case, n):
     return np.stack([look_along(torch.tensor(q), fwd).numpy() for q in p])
 
 
-def _run(case, camera, method, n=12, config=TrackingConfig()):
+def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none")):
     E = _line(case, n)
     rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
     return E, track_frames(lambda k: rgb, np.arange(n) / 10.0, E, case, camera, method, "fake", config)
