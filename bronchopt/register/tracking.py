@@ -8,8 +8,10 @@ The first frame and every re-anchor start from the tracker pose itself (`T_prior
 *accepted* when the method's confidence is NaN (the method does not judge itself) or at least
 `min_confidence`, its camera centre is inside the lumen (CT SDF < 0), and it moved the pose no more than
 `max_step_mm` / `max_step_rad` from the prior (`max_anchor_mm` / `max_anchor_rad` on anchored frames,
-where the tracker's whole registration error may have to be undone). A rejected frame keeps its prior;
-`reanchor_after` rejected frames in a row make the next frame start from the tracker again.
+where the tracker's whole registration error may have to be undone), and it lies within the tracker's
+error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose). A rejected frame keeps
+its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
+make the frame start from the tracker again.
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
 `T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
@@ -58,6 +60,15 @@ class TrackingConfig:
     """largest accepted correction on an anchored frame (first frame, re-anchor)."""
     max_anchor_rad: float = 0.4
     """largest accepted rotation on an anchored frame."""
+    max_correction_mm: float = 10.0
+    """largest plausible distance (mm) between a corrected camera centre and the tracker's: the error
+    budget of the tracker presets (registration up to ~4 mm, breathing 2.5 mm, drift, jitter) plus 3 mm
+    of CT-to-body divergence. A result beyond it is rejected, and a prior beyond it re-anchors: vision
+    that drifts along a featureless tube (where depth does not fix the position along the axis) is
+    held within the tracker's error instead of running away."""
+    max_correction_rad: float = 0.2
+    """largest plausible rotation (rad) between a corrected pose and the tracker's (the presets' rotation
+    errors are below 0.06 rad)."""
     smoothing: Literal["none", "blend"] = "blend"
     """`blend`: pull the accepted pose towards the prior by `smoothing_gain` on SE(3). It pays on the
     phantom sequences (`benchmarks/bench_tracking.py`, ph100 seeds 1 and 7 at 15 fps: ATE 1.13 -> 1.09
@@ -85,6 +96,11 @@ def blend_toward(T: np.ndarray, T_target: np.ndarray, gain: float) -> np.ndarray
     """`T · exp(gain · log(T^-1 · T_target))` (4, 4): the SE(3) geodesic from T (gain 0) to T_target (1)."""
     Tt, Tg = torch.as_tensor(T, dtype=torch.float64), torch.as_tensor(T_target, dtype=torch.float64)
     return compose(Tt, se3_exp(gain * se3_log(compose(inverse(Tt), Tg)))).numpy()
+
+
+def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
+    """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
+    return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
 
 
 @dataclass
@@ -127,6 +143,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         if anchored:
             rejected_run = 0
         prior = tracker[k].copy() if anchored else prior_pose(records[-1].pose, tracker[k - 1], tracker[k])
+        if not anchored and _implausible(prior, tracker[k], config):
+            anchored, prior, rejected_run = True, tracker[k].copy(), 0
         t0 = time.perf_counter()
         rgb = frames(k)
         t1 = time.perf_counter()
@@ -143,6 +161,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             reason = "outside the lumen"
         elif dt > lim_t or dr > lim_r:
             reason = "step too large"
+        elif _implausible(result.pose, tracker[k], config):
+            reason = "far from the tracker"
         else:
             reason = ""
         accepted = not reason

@@ -99,3 +99,11 @@ def test_oracle_methods_are_refused(small_case, camera):
     m.needs_true_depth = True
     with pytest.raises(InputError):
         _run(small_case, camera, m, n=2)
+
+
+def test_corrections_beyond_the_tracker_budget_are_refused(small_case, camera):
+    # 0.4 mm per frame accumulates past a 1 mm budget: rejected, then the carried prior re-anchors
+    cfg = TrackingConfig(smoothing="none", max_correction_mm=1.0, reanchor_after=100)
+    E, recs = _run(small_case, camera, _Shift(shift=0.4), n=8, config=cfg)
+    assert [r.accepted for r in recs[:3]] == [True, True, False] and recs[2].reason == "far from the tracker"
+    assert all(np.linalg.norm(r.pose[:3, 3] - e[:3, 3]) <= 1.0 + 1e-9 for r, e in zip(recs, E))
