@@ -10,8 +10,9 @@ from bronchopt.errors import InputError
 
 
 def _cmd_phantom(args: argparse.Namespace) -> None:
-    from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
+    from bronchopt.anatomy.phantom import PhantomConfig, check_phantom_out, generate_phantom, write_phantom
 
+    check_phantom_out(args.out)
     config = PhantomConfig(voxel_size_mm=args.voxel_size, generations=args.generations)
     phantom = generate_phantom(args.seed, config)
     nifti, centerline = write_phantom(phantom, args.out)
@@ -23,11 +24,12 @@ def _cmd_prepare(args: argparse.Namespace) -> None:
     from bronchopt.case import prepare_case
 
     info = prepare_case(args.segmentation, args.out, spacing=tuple(args.spacing) if args.spacing else None,
-                        labels=args.label)
+                        labels=args.label, threshold=args.threshold, overwrite=args.overwrite)
     c, k = info["counts"], info["checks"]
+    extra = ", airway.nii.gz (mask with the corrected header)" if "airway.nii.gz" in info["files"] else ""
     print(f"prepared {args.out}: {c['mesh_faces']} faces, {c['branches']} branches "
           f"(per generation {c['branches_per_generation']}), trachea {k['trachea_width_mm']} mm wide, "
-          f"{sum(info['timings'].values()):.1f} s")
+          f"{sum(info['timings'].values()):.1f} s{extra}")
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
@@ -73,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("phantom", help="write a procedural airway phantom (NIfTI + ground-truth centerline)")
     p.add_argument("--seed", type=int, default=0, help="patient seed (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output .nii.gz path")
-    p.add_argument("--voxel-size", type=float, default=0.5, help="voxel size in mm (default 0.5)")
+    p.add_argument("--voxel-size", type=float, default=0.5, help="voxel size in mm, 0.05-5 (default 0.5)")
     p.add_argument("--generations", type=int, default=6, help="airway generations below the trachea (default 6)")
     p.set_defaults(func=_cmd_phantom)
 
@@ -82,7 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="case folder to write")
     p.add_argument("--spacing", type=float, nargs=3, metavar=("SX", "SY", "SZ"),
                    help="voxel size in mm per array axis, overriding the header (axis directions kept)")
-    p.add_argument("--label", type=int, nargs="+", help="label value(s) that are airway (default: all non-zero)")
+    p.add_argument("--label", type=int, nargs="+", help="label value(s) that are airway, each must occur "
+                   "(default: all non-zero)")
+    p.add_argument("--threshold", type=float, metavar="T",
+                   help="voxels >= T are airway (needed for a float probability map)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out, replacing only bronchopt's case files there")
     p.set_defaults(func=_cmd_prepare)
 
     p = sub.add_parser("demo", help="the main job on the built-in phantom: case, fly-through, benchmark, evaluation")

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bronchopt.anatomy.limits import SPACING_MM, check_grid
 from bronchopt.anatomy.tree import AirwayTree, Branch
 from bronchopt.errors import InputError
 from bronchopt.fileio import atomic_path
@@ -52,6 +53,7 @@ __all__ = [
     "write_phantom",
     "kitaoka_angles",
     "centerline_path_for",
+    "check_phantom_out",
 ]
 
 
@@ -164,8 +166,9 @@ class PhantomConfig:
             raise InputError(f"PhantomConfig.region_points must be an integer of at least 100, got {self.region_points!r}.")
         if not (isinstance(self.margin_mm, (int, float)) and self.margin_mm >= 3.0):
             raise InputError(f"PhantomConfig.margin_mm must be at least 3 mm, got {self.margin_mm!r}.")
-        if self.voxel_size_mm > 5.0:
-            raise InputError(f"PhantomConfig.voxel_size_mm must be at most 5 mm, got {self.voxel_size_mm!r}.")
+        if not SPACING_MM[0] <= self.voxel_size_mm <= SPACING_MM[1]:
+            raise InputError(f"The phantom voxel size must be {SPACING_MM[0]}-{SPACING_MM[1]} mm, "
+                             f"got {self.voxel_size_mm!r}.")
         if self.length_jitter >= 1.0:
             raise InputError(f"PhantomConfig.length_jitter must be below 1, got {self.length_jitter!r}.")
         if self.curvature > 0.5 or self.wall_irregularity > 0.3:
@@ -549,6 +552,7 @@ def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: flo
     lo = np.min([np.min(b.points - b.radius.max(), axis=0) for b in branches], axis=0) - margin
     hi = np.max([np.max(b.points + b.radius.max(), axis=0) for b in branches], axis=0) + margin
     shape = tuple(int(v) for v in np.ceil((hi - lo) / voxel).astype(int) + 1)
+    check_grid(shape, [voxel] * 3, "the phantom")
     affine = np.diag([voxel, voxel, voxel, 1.0])
     affine[:3, 3] = lo
     mask = np.zeros(shape, dtype=bool)
@@ -607,6 +611,23 @@ def generate_phantom(seed: int, config: PhantomConfig = PhantomConfig()) -> Phan
     return Phantom(mask=mask, affine=affine, tree=tree, config=config, seed=int(seed))
 
 
+def check_phantom_out(out_path: str | Path) -> Path:
+    """`out_path` as a Path if the phantom can be written there (a .nii/.nii.gz file name, not a
+    folder, in a folder); else an `InputError`. Cheap: call it before generating."""
+    out_path = Path(out_path)
+    if not re.search(r"\.nii(\.gz)?$", out_path.name) or re.fullmatch(r"\.nii(\.gz)?", out_path.name):
+        raise InputError(f"The phantom output must be a .nii or .nii.gz file name, got {str(out_path)!r}.")
+    for p in (out_path, centerline_path_for(out_path)):
+        if p.is_dir():
+            raise InputError(f"{p}: is a folder; the phantom output must be a .nii or .nii.gz file name.")
+        for parent in p.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise InputError(f"{parent}: is a file, not a folder to write the phantom in.")
+                break
+    return out_path
+
+
 def write_phantom(phantom: Phantom, out_path: str | Path) -> tuple[Path, Path]:
     """Write the mask as a uint8 binary NIfTI and the ground truth beside it, both atomically.
 
@@ -620,21 +641,13 @@ def write_phantom(phantom: Phantom, out_path: str | Path) -> tuple[Path, Path]:
     Raises:
         InputError: if `out_path` does not end in `.nii` or `.nii.gz`.
     """
-    import nibabel as nib
+    from bronchopt.anatomy.io import save_mask_nifti
 
-    out_path = Path(out_path)
-    if not re.search(r"\.nii(\.gz)?$", out_path.name) or re.fullmatch(r"\.nii(\.gz)?", out_path.name):
-        raise InputError(f"The phantom output must be a .nii or .nii.gz file name, got {str(out_path)!r}.")
-    image = nib.Nifti1Image(phantom.mask.astype(np.uint8), phantom.affine)
-    header = image.header
-    header.set_data_dtype(np.uint8)
-    header.set_xyzt_units(xyz="mm")
-    header.set_zooms(tuple(float(v) for v in np.abs(np.diag(phantom.affine)[:3])))
-    image.set_sform(phantom.affine, code="scanner")
-    image.set_qform(phantom.affine, code="scanner")
-    header["descrip"] = f"bronchopt phantom seed={phantom.seed}".encode()[:79]
-    with atomic_path(out_path) as tmp:
-        nib.save(image, str(tmp))
+    out_path = check_phantom_out(out_path)
     centerline_path = centerline_path_for(out_path)
-    phantom.tree.save(centerline_path)
+    try:
+        save_mask_nifti(phantom.mask, phantom.affine, out_path, f"bronchopt phantom seed={phantom.seed}")
+        phantom.tree.save(centerline_path)
+    except OSError as e:
+        raise InputError(f"{out_path}: cannot write the phantom ({e.strerror or e}).") from None
     return out_path, centerline_path

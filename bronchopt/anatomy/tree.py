@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from bronchopt import fileio
+from bronchopt.errors import InputError
 
 
 @dataclass
@@ -91,6 +92,12 @@ class AirwayTree:
 
     @classmethod
     def from_dict(cls, d: dict) -> "AirwayTree":
+        """Build a tree from its `centerline.json` content, checked (see `_check_tree_dict`).
+
+        Raises:
+            InputError: one sentence saying what is malformed (the caller adds the file name).
+        """
+        _check_tree_dict(d)
         branches = [
             Branch(
                 id=int(b["id"]),
@@ -108,4 +115,68 @@ class AirwayTree:
 
     @classmethod
     def load(cls, path: str | Path) -> "AirwayTree":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a `centerline.json`; a missing, truncated or malformed file is an `InputError` naming it."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such file.") from None
+        except OSError as e:
+            raise InputError(f"{path}: cannot read it ({e.strerror or e}).") from None
+        except (UnicodeDecodeError, ValueError) as e:
+            raise InputError(f"{path}: not valid JSON, truncated or corrupt ({e}).") from None
+        try:
+            return cls.from_dict(d)
+        except InputError as e:
+            raise InputError(f"{path}: malformed centerline ({e}).") from None
+
+
+def _check_tree_dict(d) -> None:
+    """A `centerline.json` dict: "root" and a non-empty "branches" list; each branch an integer id
+    (unique), parent (null only for the root, else an existing id, no cycles), generation, and
+    equally long finite "points" (N, 3) and non-negative "radius" (N,)."""
+    if not isinstance(d, dict) or "root" not in d or not isinstance(d.get("branches"), list):
+        raise InputError("expected an object with 'root' and a 'branches' list")
+    if not d["branches"]:
+        raise InputError("no branches")
+
+    def integer(v, what: str) -> int:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v):
+            raise InputError(f"{what} is {v!r}, not an integer")
+        return int(v)
+
+    root = integer(d["root"], "'root'")
+    parents: dict[int, int | None] = {}
+    for k, b in enumerate(d["branches"]):
+        if not isinstance(b, dict) or not {"id", "parent", "generation", "points", "radius"} <= b.keys():
+            raise InputError(f"branch {k} lacks one of id, parent, generation, points, radius")
+        i = integer(b["id"], f"branch {k}'s id")
+        if i in parents:
+            raise InputError(f"branch id {i} occurs twice")
+        parents[i] = None if b["parent"] is None else integer(b["parent"], f"branch {i}'s parent")
+        integer(b["generation"], f"branch {i}'s generation")
+        try:
+            pts = np.asarray(b["points"], dtype=np.float64)
+            rad = np.asarray(b["radius"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"branch {i}'s points or radius are not numbers") from None
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 1:
+            raise InputError(f"branch {i}'s points are not a list of [x, y, z]")
+        if rad.shape != (len(pts),):
+            raise InputError(f"branch {i} has {len(pts)} points but {rad.size} radii")
+        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(rad)) and np.all(rad >= 0)):
+            raise InputError(f"branch {i} has NaN, infinite or negative values")
+    if root not in parents or parents[root] is not None:
+        raise InputError(f"the root {root} is not a branch without parent")
+    for i, p in parents.items():
+        if p is None and i != root:
+            raise InputError(f"branch {i} has no parent but is not the root")
+        if p is not None and p not in parents:
+            raise InputError(f"branch {i}'s parent {p} does not exist")
+    for i in parents:  # every chain of parents reaches the root
+        seen, cur = set(), i
+        while parents[cur] is not None:
+            if cur in seen:
+                raise InputError(f"the parent links of branch {i} form a cycle")
+            seen.add(cur)
+            cur = parents[cur]

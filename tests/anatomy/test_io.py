@@ -43,8 +43,10 @@ def test_label_selection(tmp_path):
     data[0:2, 0:2, 0:2] = 7
     path = write_nifti(tmp_path / "lab.nii.gz", data, affine)
     assert load_airway(path, labels=[3]).report["dropped_component_sizes"] == []
-    with pytest.raises(InputError, match="none of the labels"):
+    with pytest.raises(InputError, match=r"label\(s\) 5 asked for"):
         load_airway(path, labels=[5])
+    with pytest.raises(InputError, match=r"label\(s\) 9 asked for .*values present include 0, 3, 7"):
+        load_airway(path, labels=[3, 9])
 
 
 def test_spacing_override_changes_affine(tmp_path):
@@ -58,7 +60,7 @@ def test_spacing_override_changes_affine(tmp_path):
 @pytest.mark.parametrize(
     "make, match",
     [
-        (lambda p: p.write_bytes(b"not a nifti"), "cannot read"),
+        (lambda p: p.write_bytes(b"not a nifti"), "not a NIfTI"),
         (lambda p: write_nifti(p, np.zeros((4, 4), np.uint8)), "3-D"),
         (lambda p: write_nifti(p, np.zeros((20, 20, 20), np.uint8)), "empty"),
         (lambda p: write_nifti(p, np.ones((20, 20, 20), np.uint8)), "fills the whole volume"),
@@ -80,5 +82,6 @@ def test_missing_file(tmp_path):
 def test_bad_spacing(tmp_path):
     mask, affine = y_tube_mask(1.0)
     path = write_nifti(tmp_path / "y.nii.gz", mask.astype(np.uint8), affine)
-    with pytest.raises(InputError, match="positive"):
-        load_airway(path, spacing=(0.5, 0.0, 1.0))
+    for bad in [(0.5, 0.0, 1.0), (50.0, 50.0, 50.0), (0.5, float("nan"), 1.0), (0.01, 1.0, 1.0)]:
+        with pytest.raises(InputError, match="outside the accepted 0.05-5.0 mm"):
+            load_airway(path, spacing=bad)
