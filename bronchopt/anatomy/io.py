@@ -162,6 +162,9 @@ def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         first = memoryview(bytearray(544))
         got = stream.read_into(first)
+        if stream.gz and got < 348:
+            raise InputError(f"{path}: the file is truncated (its gzip stream holds only {got} bytes, not even a "
+                             f"NIfTI header).")
         header = _parse_header(path, bytes(first[:got]))
         shape = tuple(int(s) for s in header.get_data_shape())
         dtype = header.get_data_dtype()
@@ -179,7 +182,9 @@ def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 f"the bound of {limits.MAX_VOLUME_VOXELS / 1e6:.0f} M voxels and "
                 f"{limits.MAX_VOLUME_BYTES / 2**20:.0f} MiB of voxel data - crop it to the airway first."
             )
-        offset = int(header.get_data_offset())
+        # A single-file NIfTI's data starts at vox_offset, never inside the header (+4 extension bytes);
+        # writers leaving vox_offset 0 mean "right after the header".
+        offset = max(int(header.get_data_offset()), header.sizeof_hdr + 4)
         if offset > _MAX_HEADER_OFFSET:
             raise InputError(f"{path}: the NIfTI header's data offset ({offset} bytes) is implausible.")
         buf = bytearray(n_bytes)
@@ -325,7 +330,8 @@ def load_airway(
             )
     _check_affine(path, affine, "the affine with --spacing")
 
-    mask = _select(path, data, labels, threshold)
+    # NIfTI data is Fortran-ordered; scipy's labelling is ~10x faster on a C-ordered mask.
+    mask = np.ascontiguousarray(_select(path, data, labels, threshold))
     del data
     n_in = int(mask.sum())
     if n_in == 0:
@@ -340,12 +346,13 @@ def load_airway(
     del mask
     sizes = np.bincount(labelled.ravel())[1:]
     keep = int(np.argmax(sizes)) + 1
-    mask = labelled == keep
+    box = ndimage.find_objects(labelled, max_label=keep)[keep - 1]
+    lo2 = np.array([b.start for b in box])
+    hi2 = np.array([b.stop for b in box])
+    limits.check_grid(hi2 - lo2 + 2 * margin_vox, spacing_arr, f"{path}: the airway")
+    mask = labelled[box] == keep
     del labelled
     dropped = sorted((int(s) for i, s in enumerate(sizes) if i + 1 != keep), reverse=True)
-    lo2, hi2 = _bounding_box(mask)
-    limits.check_grid(hi2 - lo2 + 2 * margin_vox, spacing_arr, f"{path}: the airway")
-    mask = mask[lo2[0]:hi2[0], lo2[1]:hi2[1], lo2[2]:hi2[2]].copy()
     lo = lo + lo2
 
     extent_mm = np.array(mask.shape) * spacing_arr

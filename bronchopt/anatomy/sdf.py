@@ -91,8 +91,26 @@ class SDFGrid:
                 torch.as_tensor(np.linalg.inv(self.affine), dtype=dtype, device=device))
 
 
-SLAB_VOXELS = 8_000_000
-"""Voxels per slab of the slab-wise distance transform (scipy's EDT needs ~60 bytes per voxel)."""
+SLAB_VOXELS = 16_000_000
+"""Voxels per slab of the slab-wise distance transform (~25 bytes per voxel: scipy's feature
+transform and a float32 distance; scipy's own distance output would need ~60)."""
+
+
+def _edt(feature_free: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Euclidean distance (float32 mm) of each True voxel to the nearest False one: scipy's feature
+    transform, turned into distances in float32 one axis at a time (no index grid, no float64)."""
+    ft = ndimage.distance_transform_edt(feature_free, sampling=spacing, return_distances=False, return_indices=True)
+    d2 = np.zeros(feature_free.shape, dtype=np.float32)
+    for k in range(3):
+        shape = [1, 1, 1]
+        shape[k] = feature_free.shape[k]
+        diff = (ft[k] - np.arange(feature_free.shape[k], dtype=ft.dtype).reshape(shape)).astype(np.float32)
+        diff *= np.float32(spacing[k])
+        diff *= diff
+        d2 += diff
+        del diff
+    del ft
+    return np.sqrt(d2, out=d2)
 
 
 def _edt_slabs(feature_free: np.ndarray, spacing: np.ndarray, halo_mm: float) -> np.ndarray:
@@ -107,7 +125,7 @@ def _edt_slabs(feature_free: np.ndarray, spacing: np.ndarray, halo_mm: float) ->
     n = feature_free.shape[axis]
     per_slice = feature_free.size // n
     h = int(np.ceil(halo_mm / spacing[axis])) + 1
-    core = max(SLAB_VOXELS // max(per_slice, 1) - 2 * h, h, 8)
+    core = max(SLAB_VOXELS // max(per_slice, 1) - 2 * h, 3 * h, 8)
     out = np.empty(feature_free.shape, dtype=np.float32)
     for k0 in range(0, n, core):
         k1 = min(k0 + core, n)
@@ -121,7 +139,7 @@ def _edt_slabs(feature_free: np.ndarray, spacing: np.ndarray, halo_mm: float) ->
         if piece.all():
             out[tuple(index)] = np.inf
             continue
-        out[tuple(index)] = ndimage.distance_transform_edt(piece, sampling=spacing)[tuple(inner)]
+        out[tuple(index)] = _edt(piece, spacing)[tuple(inner)]
     return out
 
 
@@ -132,7 +150,7 @@ def compute_sdf(mask: np.ndarray, affine: np.ndarray, clip_mm: float | None = 10
     0.5 puts the surface. Values are clipped at +`clip_mm` in tissue: far tissue only needs to read
     "outside", and the clipped field compresses ~4x better (ATM_001: 4.9 MB instead of 21 MB).
     With a clip the distance transforms run slab-wise (`_edt_slabs`), so the memory is ~10 bytes per
-    voxel instead of ~130; the result is the same (inside: checked against the slab halo, redone
+    voxel plus one slab instead of ~130 bytes per voxel; the result is the same (inside: checked against the slab halo, redone
     with a wider halo if a lumen is wider than estimated).
     """
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
