@@ -16,7 +16,6 @@ replaces only the files named here.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import shutil
@@ -75,14 +74,7 @@ def load_case(case_dir: str | Path) -> Case:
 def load_case_info(path: str | Path) -> dict:
     """Read a `case.json`: a JSON object whose "format" is bronchopt-case/1; else an `InputError` naming it."""
     path = Path(path)
-    try:
-        info = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file.") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read it ({e.strerror or e}).") from None
-    except (UnicodeDecodeError, ValueError) as e:
-        raise InputError(f"{path}: not valid JSON, truncated or corrupt ({e}).") from None
+    info = fileio.read_json(path)
     if not isinstance(info, dict) or info.get("format") != CASE_FORMAT:
         got = info.get("format") if isinstance(info, dict) else type(info).__name__
         raise InputError(f"{path}: not a bronchopt case.json (format {got!r}, expected {CASE_FORMAT!r}).")

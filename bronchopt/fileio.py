@@ -66,3 +66,18 @@ def write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, obj) -> None:
     write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def read_json(path: str | Path):
+    """Parse a JSON file; a missing, unreadable, truncated or invalid one is an `InputError` naming it."""
+    from bronchopt.errors import InputError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file.") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read it ({e.strerror or e}).") from None
+    except (UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: not valid JSON, truncated or corrupt ({e}).") from None

@@ -144,8 +144,9 @@ def _parse_header(path: Path, block: bytes):
     return header
 
 
-def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a NIfTI volume: (data (I, J, K), affine (4, 4), header zooms (3,)).
+def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Read a NIfTI volume: (data (I, J, K), affine (4, 4) sform else qform, header zooms (3,),
+    whether the header sets an sform or qform at all).
 
     The header is checked first (3-D, a plain numeric type, `limits.MAX_VOLUME_VOXELS` and
     `limits.MAX_VOLUME_BYTES`, a finite affine) and only then is the voxel data read, exactly as many
@@ -214,7 +215,8 @@ def _read_nifti(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         data = data.astype(np.float32) * np.float32(slope) + np.float32(inter or 0.0)
     affine = np.asarray(header.get_best_affine(), dtype=np.float64)
     zooms = np.asarray(header.get_zooms()[:3], dtype=np.float64)
-    return data, affine, zooms
+    oriented = bool(header["sform_code"] > 0 or header["qform_code"] > 0)
+    return data, affine, zooms, oriented
 
 
 def _check_affine(path: Path, affine: np.ndarray, what: str = "the header's affine") -> None:
@@ -314,7 +316,7 @@ def load_airway(
             a working grid or lumen surface above the bounds.
     """
     path = Path(path)
-    data, affine, header_spacing = _read_nifti(path)
+    data, affine, header_spacing, oriented = _read_nifti(path)
     shape = data.shape
     _check_affine(path, affine)
     if spacing is not None:
@@ -378,6 +380,9 @@ def load_airway(
     crop_affine[:3, 3] = affine[:3, :3] @ offset + affine[:3, 3]
 
     warnings = []
+    if not oriented:
+        warnings.append("the header sets neither an sform nor a qform, so the orientation (RAS) is nibabel's "
+                        "guess (x flipped); the mesh may be mirrored against other viewers")
     if len(dropped) > 100:
         warnings.append(f"the mask has {len(dropped)} pieces besides the airway ({sum(dropped)} voxels, dropped): "
                         f"speckle - check the segmentation (or its --threshold)")

@@ -117,14 +117,7 @@ class AirwayTree:
     def load(cls, path: str | Path) -> "AirwayTree":
         """Read a `centerline.json`; a missing, truncated or malformed file is an `InputError` naming it."""
         path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such file.") from None
-        except OSError as e:
-            raise InputError(f"{path}: cannot read it ({e.strerror or e}).") from None
-        except (UnicodeDecodeError, ValueError) as e:
-            raise InputError(f"{path}: not valid JSON, truncated or corrupt ({e}).") from None
+        d = fileio.read_json(path)
         try:
             return cls.from_dict(d)
         except InputError as e:
