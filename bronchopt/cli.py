@@ -23,8 +23,12 @@ def _cmd_phantom(args: argparse.Namespace) -> None:
 def _cmd_prepare(args: argparse.Namespace) -> None:
     from bronchopt.case import prepare_case
 
-    info = prepare_case(args.segmentation, args.out, spacing=tuple(args.spacing) if args.spacing else None,
-                        labels=args.label, threshold=args.threshold, overwrite=args.overwrite)
+    try:
+        info = prepare_case(args.segmentation, args.out, spacing=tuple(args.spacing) if args.spacing else None,
+                            labels=args.label, threshold=args.threshold, overwrite=args.overwrite)
+    except MemoryError:
+        raise InputError(f"{args.segmentation}: ran out of memory while preparing it (the stated bounds keep "
+                         f"prepare under 4 GB; this machine or process allows less).") from None
     c, k = info["counts"], info["checks"]
     extra = ", airway.nii.gz (mask with the corrected header)" if "airway.nii.gz" in info["files"] else ""
     print(f"prepared {args.out}: {c['mesh_faces']} faces, {c['branches']} branches "

@@ -108,7 +108,7 @@ def run_demo(out: Path, seed: int = 0) -> Path:
 
     case_dir = out / f"phantom{seed}"
     print(f"[2/5] preparing {nifti} -> {case_dir} (mesh, centerline, SDF)")
-    info = prepare_case(nifti, case_dir, log=lambda *a, **k: None)
+    info = prepare_case(nifti, case_dir, log=lambda *a, **k: None, overwrite=True)  # the demo owns its folder
     counts, checks = info["counts"], info["checks"]
     print(f"      {counts['branches']} branches, {counts['mesh_faces']} faces, trachea "
           f"{checks['trachea_width_mm']} mm wide, {sum(info['timings'].values()):.0f} s")

@@ -332,8 +332,7 @@ def load_airway(
             )
     _check_affine(path, affine, "the affine with --spacing")
 
-    # NIfTI data is Fortran-ordered; scipy's labelling is ~10x faster on a C-ordered mask.
-    mask = np.ascontiguousarray(_select(path, data, labels, threshold))
+    mask = _select(path, data, labels, threshold)
     del data
     n_in = int(mask.sum())
     if n_in == 0:
@@ -343,7 +342,8 @@ def load_airway(
 
     # Crop to the selection's bounding box first: labelling a full CT grid costs seconds.
     lo, hi = _bounding_box(mask)
-    mask = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    # NIfTI data is Fortran-ordered; scipy's labelling is several times faster on a C-ordered crop.
+    mask = np.ascontiguousarray(mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
     labelled, n_comp = ndimage.label(mask)
     del mask
     sizes = np.bincount(labelled.ravel())[1:]

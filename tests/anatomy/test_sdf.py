@@ -52,3 +52,14 @@ def test_save_load_round_trip(tmp_path):
     with np.load(tmp_path / "sdf.npz") as z:
         assert z["sdf"].dtype == np.float32
         np.testing.assert_allclose(z["spacing"], [0.5] * 3)
+
+
+def test_slab_wise_sdf_equals_the_one_shot_transform(monkeypatch):
+    """The bounded-memory slab path (clip set, here slabs of a few slices plus their halo) gives the
+    one-shot EDT's values, clipped, to float32 precision."""
+    from bronchopt.anatomy import sdf as sdf_module
+
+    mask, affine = _ball(radius_mm=6.0, spacing=0.5, size=48)
+    exact = np.minimum(compute_sdf(mask, affine, clip_mm=None).sdf, 10.0)
+    monkeypatch.setattr(sdf_module, "SLAB_VOXELS", 48 * 48 * 4)
+    np.testing.assert_allclose(compute_sdf(mask, affine).sdf, exact, atol=1e-5)

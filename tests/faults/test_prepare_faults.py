@@ -167,11 +167,11 @@ def _oversized_header(path):
     return path
 
 
-def _grid_bomb(path):
-    """A 6-connected staircase across a 512 x 512 x 300 volume: its bounding box exceeds the working grid."""
-    data = np.zeros((512, 512, 300), np.uint8)
+def _grid_bomb(path, depth: int = 300):
+    """A 6-connected staircase across a 512 x 512 x `depth` volume: its bounding box exceeds the working grid."""
+    data = np.zeros((512, 512, depth), np.uint8)
     k = np.arange(511)
-    z = (k * 299) // 510
+    z = (k * (depth - 1)) // 510
     data[k, k, z] = data[k + 1, k, z] = data[k + 1, k + 1, z] = 1
     write_nifti(path, data, np.eye(4))
     return path
