@@ -346,7 +346,10 @@ def load_airway(
     mask = np.ascontiguousarray(mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
     labelled, n_comp = ndimage.label(mask)
     del mask
-    sizes = np.bincount(labelled.ravel())[1:]
+    sizes = np.zeros(n_comp + 1, dtype=np.int64)
+    for sl in _slabs(labelled.shape[0]):  # np.bincount casts to int64: slab-wise, not an 8-byte copy of it all
+        sizes += np.bincount(labelled[sl].ravel(), minlength=n_comp + 1)
+    sizes = sizes[1:]
     keep = int(np.argmax(sizes)) + 1
     box = ndimage.find_objects(labelled, max_label=keep)[keep - 1]
     lo2 = np.array([b.start for b in box])

@@ -39,12 +39,12 @@ def check_spacing(spacing, what: str) -> np.ndarray:
     return s
 
 
-def check_grid(shape, spacing, what: str) -> None:
+def check_grid(shape, spacing, what: str, hint: str = "use coarser voxels or crop the volume") -> None:
     """Refuse a working grid of more than `MAX_GRID_VOXELS` voxels before it is allocated."""
     n = int(np.prod([int(v) for v in shape], dtype=np.float64))
     if n > MAX_GRID_VOXELS:
         dims = " x ".join(str(int(v)) for v in shape)
         raise InputError(
             f"{what} needs a {dims} grid ({n / 1e6:.0f} M voxels at {', '.join(f'{v:g}' for v in spacing)} mm), "
-            f"above the {MAX_GRID_VOXELS / 1e6:.0f} M-voxel bound - use coarser voxels or crop the volume."
+            f"above the {MAX_GRID_VOXELS / 1e6:.0f} M-voxel bound - {hint}."
         )

@@ -552,7 +552,7 @@ def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: flo
     lo = np.min([np.min(b.points - b.radius.max(), axis=0) for b in branches], axis=0) - margin
     hi = np.max([np.max(b.points + b.radius.max(), axis=0) for b in branches], axis=0) + margin
     shape = tuple(int(v) for v in np.ceil((hi - lo) / voxel).astype(int) + 1)
-    check_grid(shape, [voxel] * 3, "the phantom")
+    check_grid(shape, [voxel] * 3, "the phantom", "use a coarser voxel size")
     affine = np.diag([voxel, voxel, voxel, 1.0])
     affine[:3, 3] = lo
     mask = np.zeros(shape, dtype=bool)

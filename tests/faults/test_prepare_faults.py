@@ -168,11 +168,17 @@ def _oversized_header(path):
 
 
 def _grid_bomb(path, depth: int = 300):
-    """A 6-connected staircase across a 512 x 512 x `depth` volume: its bounding box exceeds the working grid."""
+    """A 6-connected staircase from corner to corner of a 512 x 512 x `depth` volume: its bounding box
+    exceeds the working grid."""
     data = np.zeros((512, 512, depth), np.uint8)
-    k = np.arange(511)
-    z = (k * (depth - 1)) // 510
-    data[k, k, z] = data[k + 1, k, z] = data[k + 1, k + 1, z] = 1
+    end = np.array([511, 511, depth - 1])
+    p = np.zeros(3, int)
+    steps = int(end.sum())
+    for n in range(1, steps + 1):  # step along the axis that lags furthest behind the straight line
+        k = int(np.argmax(end * n / steps - p))
+        p[k] += 1
+        data[tuple(p)] = 1
+    data[0, 0, 0] = 1
     write_nifti(path, data, np.eye(4))
     return path
 
