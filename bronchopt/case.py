@@ -31,8 +31,8 @@ import torch
 import trimesh
 
 from bronchopt import __version__, fileio
-from bronchopt.anatomy.centerline import CenterlineConfig, extract_centerline
 from bronchopt.anatomy import limits
+from bronchopt.anatomy.centerline import CenterlineConfig, extract_centerline
 from bronchopt.anatomy.io import ROUNDNESS_WARN_ASPECT, AirwayMask, cross_section, load_airway, save_mask_nifti
 from bronchopt.anatomy.mesh import MeshConfig, extract_mesh, inward_normal_fraction, load_mesh, write_ply
 from bronchopt.anatomy.sdf import SDFGrid, compute_sdf
