@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
                                                         "--spacing", "50", "50", "50"]),
             ("80x80x160 mask --spacing 5 5 5", prep + [str(tmp / "m80.nii.gz"), "--out", str(tmp / "b"),
                                                      "--spacing", "5", "5", "5"]),
-            ("staircase across 512x512x300", prep + [str(_grid_bomb(tmp / "stair.nii.gz")), "--out", str(tmp / "c")]),
+            ("staircase across 512x512x300", prep + [str(_grid_bomb(tmp / "stair.nii.gz", depth=300)), "--out",
+                                                     str(tmp / "c")]),
             ("staircase across 512x512x1024 (volume bound)",
              prep + [str(_grid_bomb(tmp / "stair1024.nii.gz", depth=1024)), "--out", str(tmp / "d")]),
         ]

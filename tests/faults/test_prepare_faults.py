@@ -167,9 +167,9 @@ def _oversized_header(path):
     return path
 
 
-def _grid_bomb(path, depth: int = 300):
+def _grid_bomb(path, depth: int = 256):
     """A 6-connected staircase from corner to corner of a 512 x 512 x `depth` volume: its bounding box
-    exceeds the working grid."""
+    (plus margin) exceeds the working grid for depth >= 250."""
     data = np.zeros((512, 512, depth), np.uint8)
     end = np.array([511, 511, depth - 1])
     p = np.zeros(3, int)
@@ -184,12 +184,12 @@ def _grid_bomb(path, depth: int = 300):
 
 
 def _gzip_bomb(path):
-    """A valid header for 512^3 uint8 (128 MiB of zeros: an empty mask) followed by 4 GiB more zeros in
+    """A valid header for 256^3 uint8 (16 MiB of zeros: an empty mask) followed by 4 GiB more zeros in
     further gzip members (4 MB on disk): the reader must stop at what the header declares."""
     hdr = nib.Nifti1Header()
-    hdr.set_data_shape((512, 512, 512))
+    hdr.set_data_shape((256, 256, 256))
     hdr.set_data_dtype(np.uint8)
-    member = gzip.compress(hdr.binaryblock + b"\0" * 4 + b"\0" * (512**3), compresslevel=1)
+    member = gzip.compress(hdr.binaryblock + b"\0" * 4 + b"\0" * (256**3), compresslevel=1)
     tail = gzip.compress(b"\0" * (1 << 24), compresslevel=9)
     path.write_bytes(member + tail * 256)
     return path
