@@ -164,7 +164,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
             if not (case / "case.json").is_file():
                 log(f"[train all] phantom {seed}: generate and prepare")
                 nifti, _ = write_phantom(generate_phantom(seed, phantom_config), out / "phantoms" / f"p{seed}.nii.gz")
-                prepare_case(nifti, case, log=lambda _: None)
+                prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
             if not (ds / "dataset.json").is_file():
                 log(f"[train all] phantom {seed}: train-mode dataset")
                 last = i == len(preset.seeds) - 1
