@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -36,12 +37,12 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     run_demo(Path(args.out), seed=args.seed)
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> None:
+def _cmd_evaluate(args: argparse.Namespace) -> int:
     from bronchopt.eval.report import comparison_markdown, load_summary, text_table
 
     if args.compare:
-        if args.dataset is not None or args.method is not None:
-            raise InputError("--compare takes results folders only; leave out DATASET and --method.")
+        if args.dataset is not None or args.method is not None or args.rerun is not None:
+            raise InputError("--compare takes results folders only; leave out DATASET, --method and --rerun.")
         summaries = [load_summary(d) for d in args.compare]
         text = comparison_markdown(summaries)
         if args.out is not None:
@@ -51,19 +52,36 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
             print(f"comparison table (all pairs and in-lumen pairs): {args.out}")
         else:
             print(text)
-            return
+            return 0
         print(text_table(summaries))
-        return
-    if args.dataset is None or args.method is None or args.out is None:
-        raise InputError("evaluate needs DATASET, --method NAME and --out RESULTS (or --compare RESULTS...).")
-    from bronchopt.eval.harness import evaluate
+        return 0
+    from bronchopt.eval.harness import evaluate, rerun
 
-    summary = evaluate(args.dataset, args.method, args.out, workers=args.workers, max_pairs=args.pairs,
-                       figures=args.figures)
-    from bronchopt.eval.report import text_table
-
+    if args.rerun is not None:
+        if args.dataset is not None or args.method is not None or args.out is None:
+            raise InputError("--rerun RESULTS takes the method, dataset and options from RESULTS/summary.json: "
+                             "give only --out NEW (and --workers).")
+        if args.resume or args.blank or args.pairs is not None or args.figures is not None:
+            raise InputError("--rerun repeats the recorded options; leave out --resume, --blank, --pairs and "
+                             "--figures.")
+        summary = rerun(args.rerun, args.out, workers=args.workers)
+    else:
+        if args.dataset is None or args.method is None or args.out is None:
+            raise InputError("evaluate needs DATASET, --method NAME and --out RESULTS (or --compare RESULTS..., "
+                             "or --rerun RESULTS --out NEW).")
+        summary = evaluate(args.dataset, args.method, args.out, workers=args.workers, max_pairs=args.pairs,
+                           figures=6 if args.figures is None else args.figures, blank=args.blank,
+                           resume=args.resume)
     print(text_table([summary]))
     print(f"results: {args.out}/summary.md (all pairs and in-lumen pairs), pairs.csv, poses/, figures/")
+    failed, n = summary["levels"]["all"].get("failed", 0), summary["levels"]["all"]["n"]
+    if failed:
+        what = "error" if args.strict else "warning"
+        print(f"bronchopt evaluate: {what}: the method failed on {failed} of {n} pair(s) (raised, returned None "
+              f"or a bad pose); they are scored at their initial pose, see status and error in "
+              f"{args.out}/pairs.csv.", file=sys.stderr)
+        return 3 if args.strict else 0
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,23 +123,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="results folder (with --compare: optional markdown file)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--pairs", type=int, help="evaluate at most N pairs, spread evenly")
-    p.add_argument("--figures", type=int, default=6, help="sample pairs drawn in figures/pairs.png (default 6)")
+    p.add_argument("--figures", type=int, help="sample pairs drawn in figures/pairs.png (default 6)")
     p.add_argument("--compare", type=Path, nargs="+", metavar="RESULTS", help="results folders to put side by side")
+    p.add_argument("--strict", action="store_true", help="exit 3 when the method failed on any pair "
+                   "(default: a warning, exit 0)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted run in --out, skipping the "
+                   "pairs it scored (same method, dataset and options)")
+    p.add_argument("--blank", action="store_true", help="replace every frame by uniform grey (RGB 128): the "
+                   "method runs with no image evidence")
+    p.add_argument("--rerun", type=Path, metavar="RESULTS", help="evaluate again with the method, dataset and "
+                   "options recorded in RESULTS/summary.json, into --out")
     p.set_defaults(func=_cmd_evaluate)
     return parser
 
 
+class Terminated(BaseException):
+    """Raised in the main process by SIGTERM, so that it unwinds like Ctrl-C: pools are terminated,
+    temporary files removed, and the command ends with one line."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+# Commands that can finish an interrupted run, and how.
+_RESUME_HINT = {"make-dataset": "; rerun with --resume to finish", "evaluate": "; rerun with --resume to finish"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Exit codes: 0 done, 2 bad input (one sentence on stderr), 3 a failure that
+    `--strict` turns into an error, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."""
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread: leave the handlers alone
+        previous = None
+    try:
+        rc = args.func(args)
+        return rc if isinstance(rc, int) else 0
     except InputError as e:
         print(f"bronchopt {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"bronchopt {args.command}: interrupted", file=sys.stderr)
+        print(f"bronchopt {args.command}: interrupted{_RESUME_HINT.get(args.command, '')}", file=sys.stderr)
         return 130
-    return 0
+    except Terminated:
+        print(f"bronchopt {args.command}: terminated{_RESUME_HINT.get(args.command, '')}", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -66,3 +66,13 @@ def write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, obj) -> None:
     write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def read_json_dict(path: str | Path) -> dict | None:
+    """The JSON object in `path`, or None when the file is missing, unreadable, not JSON or not an object
+    (for state files whose absence or damage only means "start over")."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    return d if isinstance(d, dict) else None

@@ -7,6 +7,10 @@ the yellow lines hug the anatomy in the image, the better — and the scale-inva
 red: too far; grey where either depth is missing).
 
 `figures/errors.png`: per-level histograms of translation and rotation error, initial vs estimated.
+
+`figures/confidence.png` (only when some pair has a finite confidence): final translation and rotation
+error against the method's confidence, one colour per level; a method that judges itself well puts its
+large errors at low confidence. Failed pairs are drawn as crosses.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from bronchopt.fileio import atomic_path
 from bronchopt.render.raycast import Raycaster
 
 _CONTOUR_QUANTILES = (0.3, 0.6, 0.9)  # of the true depth, so every view gets a few lines
+_LEVEL_COLOURS = {"easy": "tab:green", "medium": "tab:orange", "hard": "tab:red"}
 
 
 def _pyplot():
@@ -58,7 +63,7 @@ def _save(fig, path: Path) -> None:
 
 
 def write_figures(dataset: BenchmarkDataset, results: Sequence, out_dir: Path, n_pairs: int = 6) -> list[Path]:
-    """Write `pairs.png` and `errors.png` under `out_dir`; returns their paths."""
+    """Write `pairs.png`, `errors.png` (and `confidence.png`) under `out_dir`; returns their paths."""
     plt = _pyplot()
     out_dir = Path(out_dir)
     written = []
@@ -82,7 +87,8 @@ def write_figures(dataset: BenchmarkDataset, results: Sequence, out_dir: Path, n
                 if (d > 0).any():
                     row[0].contour(np.where(d > 0, d, np.nan), levels=levels, colors=colour,
                                    linewidths=0.9, linestyles=style)
-            row[0].set_title(f"{r.case} pair {r.pair_id} ({r.level}), depth contours\n"
+            row[0].set_title(f"{r.case} pair {r.pair_id} ({r.level}{', METHOD FAILED' if r.failed else ''}), "
+                             f"depth contours\n"
                              f"{', '.join(f'{c:g}' for c in levels)} mm: cyan initial, yellow dashed estimate",
                              fontsize=7)
             for ax, d, label, t, rot in ((row[1], depth[0], "initial", r.init_trans_err_mm, r.init_rot_err_rad),
@@ -118,4 +124,29 @@ def write_figures(dataset: BenchmarkDataset, results: Sequence, out_dir: Path, n
     _save(fig, out_dir / "errors.png")
     plt.close(fig)
     written.append(out_dir / "errors.png")
+    if any(np.isfinite(r.confidence) for r in results):
+        written.append(_confidence_figure(plt, results, out_dir / "confidence.png"))
     return written
+
+
+def _confidence_figure(plt, results: Sequence, path: Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.8))
+    for ax, key, unit in ((axes[0], "trans_err_mm", "translation error (mm)"),
+                          (axes[1], "rot_err_rad", "rotation error (rad)")):
+        for lvl in LEVELS:
+            rs = [r for r in results if r.level == lvl and np.isfinite(r.confidence)]
+            for failed, marker in ((False, "o"), (True, "x")):
+                sel = [r for r in rs if r.failed == failed]
+                if sel:
+                    ax.scatter([r.confidence for r in sel], [getattr(r, key) for r in sel], s=12, marker=marker,
+                               color=_LEVEL_COLOURS[lvl], label=f"{lvl}{' (failed)' if failed else ''}")
+        ax.set_xlabel("confidence")
+        ax.set_ylabel(unit)
+        ax.set_xlim(-0.02, 1.02)
+        ax.legend(fontsize=7)
+    n = sum(np.isfinite(r.confidence) for r in results)
+    fig.suptitle(f"final error against confidence ({n} of {len(results)} pairs report one)", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path

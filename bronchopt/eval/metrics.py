@@ -342,3 +342,56 @@ def pair_metrics(
     if sdf_grid is not None:
         out["in_lumen"] = in_lumen(sdf_grid, T_est_np[:3, 3])
     return out
+
+
+# DESIGN §6: a pair is made worse when its final error exceeds the initial one by more than these
+# (mm, rad), and precise when both final errors are within these (mm, rad).
+WORSE_MARGINS: tuple[float, float] = (1.0, 0.05)
+PRECISE_THRESHOLDS: tuple[float, float] = (1.0, 0.05)
+
+
+def _errors(*arrays: Any) -> list[np.ndarray]:
+    out = [_as_float64(a) for a in arrays]
+    shape = np.broadcast_shapes(*(a.shape for a in out))
+    return [np.broadcast_to(a, shape) for a in out]
+
+
+def _bool_or_array(x: np.ndarray) -> bool | np.ndarray:
+    return bool(x) if x.ndim == 0 else x
+
+
+def worse_than_initial(trans_err: Any, rot_err: Any, init_trans_err: Any, init_rot_err: Any) -> bool | np.ndarray:
+    """Whether the method made a pair worse than its initial pose (DESIGN §6).
+
+    Worse: `trans_err - init_trans_err > 1 mm` or `rot_err - init_rot_err > 0.05 rad` (`WORSE_MARGINS`).
+    A NaN final error counts as worse (it cannot be shown not to be).
+
+    Args:
+        trans_err, init_trans_err: final and initial translation errors, mm, scalars or `(N,)`.
+        rot_err, init_rot_err: final and initial rotation errors, rad, same shape.
+
+    Returns:
+        `bool` for scalars, else `(N,)` bool.
+    """
+    t, r, t0, r0 = _errors(trans_err, rot_err, init_trans_err, init_rot_err)
+    dt, dr = WORSE_MARGINS
+    with np.errstate(invalid="ignore"):
+        worse = (t - t0 > dt) | (r - r0 > dr) | np.isnan(t) | np.isnan(r)
+    return _bool_or_array(worse)
+
+
+def precise(trans_err: Any, rot_err: Any) -> bool | np.ndarray:
+    """Whether a pair ends within 1 mm and 0.05 rad of the truth (`PRECISE_THRESHOLDS`, both `<=`).
+
+    Args:
+        trans_err: translation error(s) mm, scalar or `(N,)`; NaN is not precise.
+        rot_err: rotation error(s) rad, same shape.
+
+    Returns:
+        `bool` for scalars, else `(N,)` bool.
+    """
+    t, r = _errors(trans_err, rot_err)
+    mm, rad = PRECISE_THRESHOLDS
+    with np.errstate(invalid="ignore"):
+        hit = (t <= mm) & (r <= rad)
+    return _bool_or_array(hit)

@@ -14,6 +14,7 @@ from bronchopt.case import prepare_case
 from bronchopt.cli import main
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.writer import make_dataset
+from bronchopt.errors import InputError
 from bronchopt.eval.harness import CSV_COLUMNS, evaluate
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.geometry.tum import read_tum
@@ -195,3 +196,167 @@ def test_bad_dataset_files_fail_cleanly(bench, tmp_path, capsys):
         assert len(errors) == 1 and errors[0].startswith("bronchopt evaluate: error:") and words in errors[0]
         assert "Traceback" not in err
         assert not (out / "summary.json").exists() and not (out / "pairs.csv").exists()
+
+
+# --- failures, resume, replacement, confidence, blank frames, provenance and rerun ------------------
+
+class _Flaky:
+    """`init`, except on the pairs in `fail` (raises) and with a confidence that grows with the pair id."""
+
+    fail: set = set()
+    interrupt_at: int | None = None
+
+    def register(self, frame, case, T_init, camera):
+        if frame.frame_id == _Flaky.interrupt_at:
+            raise KeyboardInterrupt
+        if frame.frame_id in _Flaky.fail:
+            raise RuntimeError("no convergence\nsecond line")
+        return RegistrationResult(pose=T_init, trajectory=T_init[None], confidence=(frame.frame_id % 10) / 10)
+
+
+# Named by import path, so that pool workers find it too.
+FLAKY = "tests.eval.test_harness:_Flaky"
+
+
+def _rows_without_ms(path):
+    return [{k: v for k, v in r.items() if k != "ms"} for r in _read_pairs(path)]
+
+
+def test_a_failing_pair_is_recorded_and_the_run_finishes(bench, tmp_path, capsys):
+    from bronchopt.dataset.sampling import spread_evenly
+
+    pair_ids = [p.pair_id for p in spread_evenly(load_dataset(bench).pairs(), 20)]
+    _Flaky.fail = {pair_ids[7]}
+    try:
+        out = tmp_path / "flaky"
+        assert main(["evaluate", str(bench), "--method", FLAKY, "--out", str(out), "--workers", "1",
+                     "--pairs", "20", "--figures", "0"]) == 0
+        err = capsys.readouterr().err
+        warning = [line for line in err.splitlines() if "warning" in line]
+        assert len(warning) == 1 and "failed on 1 of 20 pair" in warning[0] and "Traceback" not in err
+        rows = _read_pairs(out / "pairs.csv")
+        assert len(rows) == 20
+        failed = [r for r in rows if r["status"] == "failed"]
+        assert len(failed) == 1 and sum(r["status"] == "ok" for r in rows) == 19
+        assert failed[0]["error"] == "RuntimeError: no convergence"
+        assert failed[0]["trans_err_mm"] == failed[0]["init_trans_err_mm"]  # scored at the initial pose
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["levels"]["all"]["failed"] == 1 and summary["levels"]["all"]["n"] == 20
+        assert sum(summary["levels"][lv]["failed"] for lv in ("easy", "medium", "hard")) == 1
+        assert "| failed |" in (out / "summary.md").read_text()
+        # --strict: the same run is an error, exit 3.
+        assert main(["evaluate", str(bench), "--method", FLAKY, "--out", str(out), "--workers", "1",
+                     "--pairs", "20", "--figures", "0", "--strict"]) == 3
+        assert "error: the method failed on 1 of 20" in capsys.readouterr().err
+    finally:
+        _Flaky.fail = set()
+
+
+def test_resume_after_an_interruption_equals_a_straight_run(bench, tmp_path):
+    straight = tmp_path / "straight"
+    from bronchopt.dataset.sampling import spread_evenly
+
+    evaluate(bench, FLAKY, straight, workers=1, figures=0, progress=False, max_pairs=16)
+    pair_ids = [p.pair_id for p in spread_evenly(load_dataset(bench).pairs(), 16)]
+    out = tmp_path / "resumed"
+    _Flaky.interrupt_at = pair_ids[5]
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            evaluate(bench, FLAKY, out, workers=1, figures=0, progress=False, max_pairs=16)
+    finally:
+        _Flaky.interrupt_at = None
+    assert not (out / "summary.json").exists() and not (out / "pairs.csv").exists()
+    assert len((out / ".partial" / "pairs.jsonl").read_text().splitlines()) == 5
+    # Another method or other options do not resume this run.
+    with pytest.raises(InputError, match="another method"):  # the settings of the run are checked
+        evaluate(bench, "init", out, workers=1, figures=0, progress=False, resume=True, max_pairs=16)
+    with open(out / ".partial" / "pairs.jsonl", "a") as f:
+        f.write('{"case": "cut sho')  # a line cut by a kill is dropped
+    summary = evaluate(bench, FLAKY, out, workers=2, figures=0, progress=False, resume=True, max_pairs=16)
+    assert _rows_without_ms(out / "pairs.csv") == _rows_without_ms(straight / "pairs.csv")
+    assert (out / "poses").is_dir() and not (out / ".partial").exists()
+    a, b = json.loads((straight / "summary.json").read_text()), summary
+    assert a["levels"]["all"]["all_pairs"]["trans_err_mm"] == b["levels"]["all"]["all_pairs"]["trans_err_mm"]
+    assert a["levels"]["all"]["confidence"] == b["levels"]["all"]["confidence"]
+    # A finished run with the same settings is left as it is.
+    before = (out / "summary.json").read_bytes()
+    again = evaluate(bench, FLAKY, out, workers=1, figures=0, progress=False, resume=True, max_pairs=16)
+    assert json.dumps(again) == json.dumps(summary)  # (NaN-safe equality)
+    assert (out / "summary.json").read_bytes() == before
+
+
+def test_rerun_into_a_results_folder_replaces_it_and_other_folders_are_refused(bench, tmp_path):
+    out = tmp_path / "r"
+    evaluate(bench, FLAKY, out, workers=1, figures=2, progress=False, max_pairs=6)
+    assert (out / "figures" / "pairs.png").is_file() and (out / "figures" / "confidence.png").is_file()
+    (out / "poses" / "stale-case.txt").write_text("# left by hand\n")
+    evaluate(bench, "init", out, workers=1, figures=0, progress=False, max_pairs=6)
+    assert not (out / "figures").exists() and not (out / "poses" / "stale-case.txt").exists()
+    assert json.loads((out / "summary.json").read_text())["method"] == "init"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("my own file")
+    with pytest.raises(InputError, match="holds no `bronchopt evaluate` results"):
+        evaluate(bench, "init", mine, workers=1, figures=0, progress=False)
+    assert (mine / "notes.txt").read_text() == "my own file" and len(list(mine.iterdir())) == 1
+
+
+def test_confidence_column_worse_and_precise_rates(bench, tmp_path):
+    out = tmp_path / "conf"
+    summary = evaluate(bench, FLAKY, out, workers=1, figures=1, progress=False)
+    rows = _read_pairs(out / "pairs.csv")
+    assert [float(r["confidence"]) for r in rows] == [(int(r["pair_id"]) % 10) / 10 for r in rows]
+    assert (out / "figures" / "confidence.png").stat().st_size > 10_000
+    b = summary["levels"]["all"]
+    # The initial pose returned unchanged: never worse; precise exactly where the initial pose already is.
+    assert b["worse_rate"] == 0.0
+    init_t = np.array([float(r["init_trans_err_mm"]) for r in rows])
+    init_r = np.array([float(r["init_rot_err_rad"]) for r in rows])
+    assert b["precise_rate"] == pytest.approx(np.mean((init_t <= 1.0) & (init_r <= 0.05)))
+    assert b["confidence"]["n"] == 30
+    md = (out / "summary.md").read_text()
+    assert "worse than initial %" in md and "≤1 mm & ≤0.05 rad %" in md
+    # init does not judge itself: NaN confidence, no confidence figure.
+    out2 = tmp_path / "init"
+    evaluate(bench, "init", out2, workers=1, figures=1, progress=False, max_pairs=3)
+    assert all(r["confidence"] == "nan" for r in _read_pairs(out2 / "pairs.csv"))
+    assert not (out2 / "figures" / "confidence.png").exists()
+
+
+def test_blank_frames_reach_the_method_as_uniform_grey(bench, tmp_path):
+    seen = []
+
+    class Probe:
+        def register(self, frame, case, T_init, camera):
+            seen.append((frame.rgb.shape, np.unique(frame.rgb).tolist()))
+            return RegistrationResult(pose=T_init, trajectory=T_init[None])
+
+    register_method("blank-probe-for-test", Probe)
+    out = tmp_path / "blank"
+    summary = evaluate(bench, "blank-probe-for-test", out, workers=1, figures=0, progress=False, max_pairs=4,
+                       blank=True)
+    ds = load_dataset(bench)
+    cam = next(iter(ds.cases.values())).camera
+    assert seen == [((cam.height, cam.width, 3), [128])] * 4
+    assert json.loads((out / "summary.json").read_text())["blank"] is True and summary["blank"] is True
+    assert "blank frames" in (out / "summary.md").read_text().splitlines()[0]
+
+
+@pytest.mark.parametrize("method", ["init", "diffrend-best"])
+def test_provenance_and_rerun_give_the_same_numbers(bench, tmp_path, capsys, method):
+    first = tmp_path / "first"
+    evaluate(bench, method, first, workers=1, figures=0, progress=False, max_pairs=3)
+    summary = json.loads((first / "summary.json").read_text())
+    prov = summary["provenance"]
+    assert summary["method"] == method and summary["options"]["pairs"] == 3
+    assert prov["dataset"]["path"].endswith("dataset.json") and len(prov["dataset"]["sha256"]) == 64
+    assert prov["code"]["bronchopt"] and "torch" in prov["code"]
+    assert "config" in prov and isinstance(prov["weights"], dict)
+    for sha in prov["weights"].values():
+        assert len(sha) == 64
+    again = tmp_path / "again"
+    assert main(["evaluate", "--rerun", str(first), "--out", str(again), "--workers", "1"]) == 0
+    capsys.readouterr()
+    assert _rows_without_ms(again / "pairs.csv") == _rows_without_ms(first / "pairs.csv")
+    assert main(["evaluate", "--rerun", str(first), "--out", str(first)]) == 2
+    assert "must differ" in capsys.readouterr().err

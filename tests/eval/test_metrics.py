@@ -376,3 +376,35 @@ def test_pair_metrics_collects_every_metric():
     assert out["si"] == scale_invariant_log(d_p, d_g)
     assert out["in_lumen"] is True
     assert "in_lumen" not in pair_metrics(T_est, T_gt, d_p, d_g, CAM)
+
+
+# --- worse than initial / precise (DESIGN §6) -------------------------------------------------------
+
+def test_worse_than_initial_hand_built():
+    from bronchopt.eval.metrics import worse_than_initial
+
+    # (final t, final r, initial t, initial r) -> worse?
+    cases = [
+        ((1.0, 0.10, 1.0, 0.10), False),   # unchanged
+        ((2.0, 0.10, 1.0, 0.10), False),   # exactly 1 mm worse: not more than the margin
+        ((2.01, 0.10, 1.0, 0.10), True),   # just over 1 mm
+        ((0.5, 0.151, 1.0, 0.10), True),   # rotation 0.051 rad worse although translation improved
+        ((0.5, 0.149, 1.0, 0.10), False),
+        ((9.0, 0.0, 8.5, 0.0), False),     # a large error that did not grow
+        ((math.nan, 0.0, 1.0, 0.0), True),  # unknown final error: counted as worse
+    ]
+    for (t, r, t0, r0), want in cases:
+        assert worse_than_initial(t, r, t0, r0) is want, (t, r, t0, r0)
+    got = worse_than_initial(np.array([c[0][0] for c in cases]), np.array([c[0][1] for c in cases]),
+                             np.array([c[0][2] for c in cases]), np.array([c[0][3] for c in cases]))
+    assert got.tolist() == [c[1] for c in cases]
+
+
+def test_precise_hand_built():
+    from bronchopt.eval.metrics import precise
+
+    assert precise(1.0, 0.05) is True          # both on the bound: within
+    assert precise(0.2, 0.051) is False
+    assert precise(1.01, 0.0) is False
+    assert precise(math.nan, 0.0) is False
+    assert precise(np.array([0.0, 3.0]), np.array([0.0, 0.0])).tolist() == [True, False]
