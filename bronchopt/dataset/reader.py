@@ -1,8 +1,16 @@
 """Read a dataset written by `bronchopt make-dataset` (layout in `dataset/writer.py`, DESIGN §4).
 
-`load_dataset(root)` checks the structure up front (format version, every case file, every pose row,
-every pair row, every frame's PNG present) and raises an `InputError` naming the file, and the line
-where there is one; pixel data is read lazily (`DatasetCase.image` / `depth`), and a corrupt PNG is an
+`load_dataset(root)` checks the structure up front and raises an `InputError` naming the file, and the
+line where there is one:
+
+- dataset.json: valid JSON, the format version, the mode, the cases;
+- per case: every case file present; calibration.json complete and positive; poses.txt and pairs.csv
+  parse row by row, end with a newline (a file cut short does not) and hold as many frames and pairs
+  as dataset.json counts (content checks such as levels and unit quaternions are `validate.py`'s);
+- every frame's PNG (and, in train mode, every initial-pose PNG): present, a PNG from its signature to
+  its closing IEND chunk, RGB (images) or one 16-bit channel (depths), at the size calibration.json says.
+
+Pixel data is decoded lazily (`DatasetCase.image` / `depth`); a PNG whose data is corrupt inside is an
 `InputError` naming it when it is read.
 
     ds = load_dataset("out/bench")
@@ -17,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +40,10 @@ from bronchopt.geometry.tum import read_tum
 from bronchopt.images import read_depth_array, read_rgb_array
 
 _CALIBRATION_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+# Colour type and bit depth of the IHDR chunk: 8-bit RGB for images, 16-bit grey for depths.
+_PNG_KINDS = {"images": (2, 8, "an 8-bit RGB"), "depths": (0, 16, "a 16-bit one-channel")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,14 +175,15 @@ def load_dataset(root: str | Path) -> BenchmarkDataset:
     if mode not in ("benchmark", "train"):
         raise InputError(f"{meta_path}: mode must be 'benchmark' or 'train', got {mode!r}.")
     try:
-        names = [str(c["name"]) for c in meta["cases"]]
+        entries = list(meta["cases"])
+        names = [str(c["name"]) for c in entries]
     except (KeyError, TypeError):
         raise InputError(f"{meta_path}: 'cases' must be a list of objects with a 'name'.") from None
-    cases = {name: _load_case(root / name, name, mode) for name in names}
+    cases = {name: _load_case(root / name, name, mode, entry, meta_path) for name, entry in zip(names, entries)}
     return BenchmarkDataset(root=root, meta=meta, cases=cases)
 
 
-def _load_case(case_dir: Path, name: str, mode: str) -> DatasetCase:
+def _load_case(case_dir: Path, name: str, mode: str, entry: dict, meta_path: Path) -> DatasetCase:
     if not case_dir.is_dir():
         raise InputError(f"{case_dir}: case folder listed in dataset.json is missing.")
     for f in ("calibration.json", "poses.txt", "pairs.csv") + CASE_FILES:
@@ -178,20 +192,62 @@ def _load_case(case_dir: Path, name: str, mode: str) -> DatasetCase:
     camera, depth_scale = _read_calibration(case_dir / "calibration.json")
     poses = _read_poses(case_dir / "poses.txt")
     pairs = _read_pairs(case_dir / "pairs.csv", name, poses)
-    folders = ["images", "depths"]
-    for frame_id in poses:
-        for folder in folders:
-            path = case_dir / folder / f"{frame_name(frame_id)}.png"
-            if not path.is_file():
-                raise InputError(f"{path}: frame PNG missing (frame {frame_id} is in poses.txt).")
+    _check_counts(entry, poses, pairs, case_dir, meta_path)
+    views = [(folder, i, f"frame PNG missing (frame {i} is in poses.txt)") for i in poses
+             for folder in ("images", "depths")]
     if mode == "train":
-        for pair in pairs:
-            for folder in ("images_init", "depths_init"):
-                path = case_dir / folder / f"{frame_name(pair.pair_id)}.png"
-                if not path.is_file():
-                    raise InputError(f"{path}: initial-pose PNG missing (pair {pair.pair_id} is in pairs.csv).")
+        views += [(folder, p.pair_id, f"initial-pose PNG missing (pair {p.pair_id} is in pairs.csv)") for p in pairs
+                  for folder in ("images_init", "depths_init")]
+    for folder, key, missing in views:
+        path = case_dir / folder / f"{frame_name(key)}.png"
+        if not path.is_file():
+            raise InputError(f"{path}: {missing}.")
+        _check_png(path, folder.removesuffix("_init"), camera)
     return DatasetCase(name=name, dir=case_dir, camera=camera, poses=poses, pairs=pairs,
                        depth_scale=depth_scale, mode=mode)
+
+
+def _check_counts(entry: dict, poses: dict, pairs: list[Pair], case_dir: Path, meta_path: Path) -> None:
+    """poses.txt and pairs.csv hold what dataset.json counts for the case (a file cut at a line end
+    parses, but comes up short)."""
+    if not isinstance(entry, dict):
+        return
+    path = case_dir / "pairs.csv"
+    want = entry.get("pairs")
+    if isinstance(want, int) and len(pairs) != want:
+        raise InputError(f"{path}: {len(pairs)} pairs, but {meta_path} counts {want} for case {entry['name']} "
+                         f"(the file is incomplete or from another run).")
+    sampled, dropped = entry.get("frames_sampled"), entry.get("frames_dropped")
+    if isinstance(sampled, int) and isinstance(dropped, int) and len(poses) != sampled - dropped:
+        raise InputError(f"{case_dir / 'poses.txt'}: {len(poses)} frames, but {meta_path} counts "
+                         f"{sampled - dropped} for case {entry['name']} (the file is incomplete or from another run).")
+
+
+def _check_png(path: Path, kind: str, camera: Camera) -> None:
+    """A whole PNG (signature, IHDR, closing IEND chunk) of the expected kind at the calibrated size.
+
+    Reads the first 33 and the last 12 bytes only; the pixel data is checked when it is decoded.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(33)
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 12))
+            tail = f.read(12)
+    except OSError as e:
+        raise InputError(f"{path}: cannot be read ({e.strerror or e}).") from None
+    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise InputError(f"{path}: not a PNG file (bad signature or header).")
+    if tail != _PNG_IEND:
+        raise InputError(f"{path}: the PNG is truncated (it does not end with the IEND chunk).")
+    width, height, bit_depth, colour = struct.unpack(">IIBB", head[16:26])
+    want_colour, want_depth, name = _PNG_KINDS[kind]
+    if (colour, bit_depth) != (want_colour, want_depth):
+        raise InputError(f"{path}: expected {name} PNG, got colour type {colour} at {bit_depth} bits.")
+    if (width, height) != (camera.width, camera.height):
+        raise InputError(f"{path}: image is {width} x {height} pixels, calibration.json says "
+                         f"{camera.width} x {camera.height}.")
 
 
 def _read_calibration(path: Path) -> tuple[Camera, float]:
@@ -210,18 +266,21 @@ def _read_calibration(path: Path) -> tuple[Camera, float]:
 
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:
-    """(line number, stripped text) of the non-blank, non-comment lines."""
+    """(line number, stripped text) of the non-blank, non-comment lines; the file must end with a
+    newline, as every file bronchopt writes does (one cut short does not)."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot be read as text ({e}).") from None
+    if text and not text.endswith("\n"):
+        raise InputError(f"{path}: the last line has no newline; the file is truncated.")
     return [(n, s) for n, line in enumerate(text.splitlines(), start=1)
             if (s := line.strip()) and not s.startswith("#")]
 
 
 def _read_poses(path: Path) -> dict[int, np.ndarray]:
-    ids, T = read_tum(path)  # validates the numbers, naming file and line
     lines = _data_lines(path)
+    ids, T = read_tum(path)  # validates the numbers, naming file and line
     poses: dict[int, np.ndarray] = {}
     for (lineno, _), name, Ti in zip(lines, ids, T.numpy()):
         if not name.isdigit():
@@ -273,3 +332,4 @@ def _read_pairs(path: Path, case: str, poses: dict[int, np.ndarray]) -> list[Pai
         pairs.append(Pair(case=case, pair_id=pair_id, frame_id=frame_id, level=level, pose_distance=numbers[0],
                           branch_id=branch_id, generation=generation, T_init=T))
     return pairs
+

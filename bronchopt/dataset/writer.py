@@ -3,13 +3,16 @@
 Layout (DESIGN §4; all lengths mm, poses `T_world_cam`):
 
     <root>/dataset.json            format "bronchopt-dataset/1", mode, split, seed, generator settings,
-                                   cases (with counts per level and initial-pose errors), total counts;
-                                   written LAST, so its presence means the dataset is complete
+                                   cases (with counts per level, initial-pose errors, the segmentation
+                                   the case was prepared from and whether it is a phantom), total
+                                   counts; written LAST, so its presence means the dataset is complete
     <root>/<case>/calibration.json width, height, fx, fy, cx, cy, depth_scale (100.0)
-    <root>/<case>/mesh.ply, centerline.json, sdf.npz, case.json   hard links to (or copies of) the case
+    <root>/<case>/mesh.ply, centerline.json, sdf.npz, case.json   copies of the prepared case
     <root>/<case>/images/<frame>.png     RGB at the ground-truth pose (6-digit zero-padded frame id)
     <root>/<case>/depths/<frame>.png     z-depth at the ground-truth pose, uint16 = round(mm * 100)
     <root>/<case>/poses.txt              TUM, ground truth per frame id
+    <root>/<case>/init_poses.txt         TUM, the initial pose per pair id (the same poses as pairs.csv,
+                                         for tools such as evo)
     <root>/<case>/pairs.csv              pair_id,frame_id,level,pose_distance,branch_id,generation,
                                          tx,ty,tz,qx,qy,qz,qw   (the initial pose, TUM field order)
     train mode only:
@@ -34,7 +37,9 @@ or a machine). Every file is written to a temporary name and renamed (`fileio.at
 finished frame leaves a record in `<root>/.partial/<case>/<frame>.json` (after its images); `resume`
 skips frames with a record and their files, and the finished dataset is identical to an uninterrupted
 run. `.partial/` (and its `settings.json`, against which a resumed run is checked) is deleted once
-dataset.json is written.
+dataset.json is written. Every case is loaded (and a bad case file refused) before anything is written;
+a run that fails or is interrupted before its first frame is finished removes what it wrote, so a plain
+rerun is not refused.
 
 Work is spread over a process pool ("forkserver" where available, else "spawn": a forked child of a
 process that has used Embree deadlocks), one pool per case whose initializer loads the case and builds
@@ -43,15 +48,15 @@ one `Raycaster` and one `Shader` per worker; `workers=1` runs in this process. A
 non-fork multiprocessing. Per frame: one full-size cast and shade at the ground truth, the cheap checks
 of the initial pose (SDF at its centre, co-visibility by ~1000 rays, see `sampling.py`), and in train
 mode one more full-size cast and shade at the initial pose; PNGs at zlib level 1 (`images.encode_png`).
-The case files are hard links where the file system allows: replace them (atomically), never edit them
-in place, or the prepared case changes too.
+Pool workers ignore SIGINT (`parallel.quiet_pool`): Ctrl-C ends the run with one line from the parent.
+The case files are copies, not hard links: editing a dataset's mesh never changes the prepared case or
+another dataset (the copy costs about as much as one rendered frame per case; BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -64,9 +69,10 @@ from bronchopt import __version__, fileio
 from bronchopt.anatomy.sdf import SDFGrid
 from bronchopt.case import CASE_FILES, load_case
 from bronchopt.dataset.sampling import (LEVELS, CenterlineSample, SamplingConfig, centerline_poses,
-                                        grid_surface_points, quantize_pose, sample_initial_pose, spread_evenly)
+                                        grid_surface_points, pose_from_values, quantize_pose,
+                                        sample_initial_pose, spread_evenly)
 from bronchopt.errors import InputError
-from bronchopt.parallel import pool_context
+from bronchopt.parallel import pool_context, quiet_pool, raise_init_error
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.se3 import rotation_angle
 from bronchopt.geometry.tum import write_tum
@@ -175,6 +181,7 @@ def _noise_seed(ss: np.random.SeedSequence) -> int:
 
 def _render_frame(task: _Task) -> dict:
     """Sample the initial pose of one frame, write its images and its record; return the record."""
+    raise_init_error()
     st = _STATE
     cfg = st.config
     cam = cfg.camera
@@ -257,11 +264,11 @@ def _prepare_output(out: Path, settings: dict, resume: bool) -> bool:
             raise InputError(f"{out}: the output folder exists and is not empty; choose a new --out, or pass "
                              f"--resume to finish an interrupted run.")
         if partial.is_file():
-            if json.loads(partial.read_text()) != settings:
+            if fileio.read_json_dict(partial) != settings:
                 raise InputError(f"{out}: the interrupted run there used other settings or cases; resume it "
                                  f"with the same options, or choose a new --out.")
         elif (out / "dataset.json").is_file():
-            meta = json.loads((out / "dataset.json").read_text())
+            meta = fileio.read_json_dict(out / "dataset.json") or {}
             if {k: meta.get(k) for k in ("format", "generator")} != {k: settings[k] for k in ("format", "generator")}:
                 raise InputError(f"{out}: holds a finished dataset made with other settings.")
             return True
@@ -282,19 +289,36 @@ def _remove_temporaries(out: Path) -> None:
             path.unlink()
 
 
-def _link_or_copy(src: Path, dst: Path) -> None:
+def _copy(src: Path, dst: Path) -> None:
     with fileio.atomic_path(dst) as tmp:
-        tmp.unlink()
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
+        shutil.copyfile(src, tmp)
 
 
 def _write_case_static(job: _CaseJob, camera: Camera) -> None:
     fileio.write_json(job.out / "calibration.json", {**camera.to_dict(), "depth_scale": DEPTH_SCALE})
     for name in CASE_FILES:
-        _link_or_copy(job.src / name, job.out / name)
+        _copy(job.src / name, job.out / name)
+
+
+def anatomy_source(case_dir: Path) -> tuple[str | None, bool | None]:
+    """The segmentation a prepared case came from (its case.json `source`) and whether that is a
+    bronchopt phantom (its NIfTI description says so); None for what cannot be told (a moved source)."""
+    try:
+        info = json.loads((case_dir / "case.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None, None
+    source = info.get("source") if isinstance(info, dict) else None
+    if isinstance(info, dict) and isinstance(info.get("phantom"), bool):
+        return source, info["phantom"]
+    if not isinstance(source, str) or not Path(source).is_file():
+        return source if isinstance(source, str) else None, None
+    try:
+        import nibabel as nib
+
+        descrip = bytes(nib.load(source).header["descrip"]).rstrip(b"\0")
+    except Exception:  # an unreadable source only means "unknown"
+        return source, None
+    return source, descrip.startswith(b"bronchopt phantom")
 
 
 def _tasks(job: _CaseJob, config: DatasetConfig) -> list[_Task]:
@@ -339,7 +363,7 @@ def _run_tasks(tasks: list[_Task], job: _CaseJob, config: DatasetConfig, workers
     ctx = pool_context(preload=[__name__])
     out = []
     chunk = max(1, min(8, len(tasks) // (4 * workers)))
-    with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=args) as pool:
+    with quiet_pool(ctx, min(workers, len(tasks)), _init_worker, args) as pool:
         for record in pool.imap(_render_frame, tasks, chunksize=chunk):
             out.append(record)
             bar.update(1)
@@ -359,8 +383,10 @@ def _case_summary(job: _CaseJob, records: list[dict]) -> dict:
                 "rot_rad_mean": round(float(np.mean([r["rot_err_rad"] for r in rs])), 4),
                 "rot_rad_std": round(float(np.std([r["rot_err_rad"] for r in rs])), 4),
             }
+    segmentation, phantom = anatomy_source(job.src)
     return {
-        "name": job.name, "source": str(job.src), "frames_sampled": len(records),
+        "name": job.name, "source": str(job.src), "segmentation": segmentation, "phantom": phantom,
+        "frames_sampled": len(records),
         "frames_dropped": len(records) - len(kept), "pairs": len(kept), "counts": counts,
         "initial_error": errors,
         "covisible_mean": round(float(np.mean([r["covisible"] for r in kept])), 4) if kept else None,
@@ -379,6 +405,9 @@ def _write_case_tables(job: _CaseJob, tasks: list[_Task], records: list[dict]) -
         lines.append(f"{r['frame_id']},{r['frame_id']},{r['level']},{r['pose_distance']:.9f},{r['branch_id']},"
                      f"{r['generation']},{','.join(r['init'])}")
     fileio.write_text(job.out / "pairs.csv", "\n".join(lines) + "\n")
+    init = np.stack([pose_from_values([float(f) for f in r["init"]]) for r in kept]) if kept else np.zeros((0, 4, 4))
+    write_tum(job.out / "init_poses.txt", [frame_name(r["frame_id"]) for r in kept], init,
+              comment=f"bronchopt dataset case {job.name}: initial T_world_cam per pair id (mm), as in pairs.csv")
 
 
 def make_dataset(
@@ -420,8 +449,6 @@ def make_dataset(
         InputError: bad options, a folder that is not a prepared case, two cases with the same name, an
             output that is not empty (without `resume`), not writable, or holds another run.
     """
-    from tqdm import tqdm
-
     sampling = _check_options(mode, seed, camera, max_trans_mm, max_rot_rad, pairs_per_case, workers, step_mm)
     appearance = AppearanceConfig(**{**asdict(appearance or AppearanceConfig()), "texture_seed": int(appearance_seed)})
     config = DatasetConfig(mode=mode, seed=int(seed), camera=camera, sampling=sampling, appearance=appearance,
@@ -442,10 +469,7 @@ def make_dataset(
         if src.name in (PARTIAL, "dataset.json"):
             raise InputError(f"{d}: a case folder may not be named {src.name!r}.")
         jobs.append(_CaseJob(i, src.name, src, out / src.name))
-    settings = _settings(config, jobs)
-    if _prepare_output(out, settings, resume):
-        return json.loads((out / "dataset.json").read_text())
-
+    # Every case is loaded (its files checked) before anything is written.
     for job in jobs:
         case = load_case(job.src)
         rng = np.random.default_rng(np.random.SeedSequence([config.seed, job.index]))
@@ -453,8 +477,35 @@ def make_dataset(
         job.samples = spread_evenly(samples, pairs_per_case) if mode == "benchmark" else samples
         if not job.samples:
             raise InputError(f"{job.src}: no camera pose fits in the lumen on its centerline.")
-    total = sum(len(j.samples) for j in jobs)
+    settings = _settings(config, jobs)
+    created = not out.exists()
+    if _prepare_output(out, settings, resume):
+        return json.loads((out / "dataset.json").read_text())
+    try:
+        return _render(out, jobs, config, workers, progress)
+    except BaseException:
+        if not resume and not any((out / PARTIAL).glob("*/*.json")):
+            _remove_run(out, created)  # nothing to resume: leave the folder as it was
+        raise
 
+
+def _remove_run(out: Path, created: bool) -> None:
+    """Delete what a run that finished no frame wrote (`out` was absent or empty before it)."""
+    if created:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for child in out.iterdir():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            child.unlink(missing_ok=True)
+
+
+def _render(out: Path, jobs: list[_CaseJob], config: DatasetConfig, workers: int, progress: bool) -> dict:
+    from tqdm import tqdm
+
+    mode, camera = config.mode, config.camera
+    total = sum(len(j.samples) for j in jobs)
     summaries = []
     with tqdm(total=total, disable=not progress, unit="frame", desc="make-dataset") as bar:
         for job in jobs:
