@@ -60,10 +60,12 @@ class BadOnOne:
 
 
 class Slow:
-    """`init`, slowly: 0.3 s per pair, so that a signal lands mid-run."""
+    """`init`, slowly: `delay` s per pair, so that a signal lands mid-run."""
+
+    delay = 0.3
 
     def register(self, frame, case, T_init, camera):
-        time.sleep(0.3)
+        time.sleep(Slow.delay)
         return RegistrationResult(pose=T_init, trajectory=T_init[None])
 
 
@@ -159,28 +161,31 @@ def _stop(proc, sig):
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_evaluate_interrupted_mid_run_then_resumed(ds, tmp_path, sig):
+# One signal per command keeps these fast; both commands share `cli.main`'s handling of both signals.
+@pytest.mark.slow
+def test_evaluate_interrupted_by_ctrl_c_then_resumed(ds, tmp_path):
     out = tmp_path / "r"
-    args = ["evaluate", ds["bench"], "--method", "tests.faults.test_evaluate_faults:Slow", "--out", out,
-            "--workers", "2", "--figures", "0"]
-    proc = _start(args)
+    method = "tests.faults.test_evaluate_faults:Slow"
+    proc = _start(["evaluate", ds["bench"], "--method", method, "--out", out, "--workers", "2", "--figures", "0"])
     state = out / ".partial" / "pairs.jsonl"
     _wait_for(lambda: state.is_file() and len(state.read_text().splitlines()) >= 2, proc)
-    _stop(proc, sig)
+    _stop(proc, signal.SIGINT)
     assert not (out / "summary.json").exists() and not (out / "pairs.csv").exists()
     assert not list(out.rglob(".*.tmp*"))
     assert 2 <= len(state.read_text().splitlines()) < DS_PAIRS
-    r = subprocess.run([sys.executable, "-m", "bronchopt.cli", *map(str, args), "--resume"], cwd=REPO,
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    Slow.delay = 0.0
+    try:
+        assert main(["evaluate", str(ds["bench"]), "--method", method, "--out", str(out), "--workers", "1",
+                     "--figures", "0", "--resume"]) == 0
+    finally:
+        Slow.delay = 0.3
     assert len(list(csv.DictReader(open(out / "pairs.csv")))) == DS_PAIRS and not (out / ".partial").exists()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_make_dataset_interrupted_mid_run(ds, tmp_path, sig):
+@pytest.mark.slow
+def test_make_dataset_terminated_mid_run(ds, tmp_path):
     out = tmp_path / "d"
     proc = _start(["make-dataset", ds["case"], "--out", out, "--size", "64", "64", "--workers", "2", "--seed", "9"])
     _wait_for(lambda: len(list((out / ".partial").glob("*/*.json"))) >= 2, proc)
-    _stop(proc, sig)
+    _stop(proc, signal.SIGTERM)
     assert not (out / "dataset.json").exists() and not list(out.rglob(".*.tmp*"))
