@@ -1,8 +1,9 @@
 """Hostile-input costs of datasets (issue 12): make-dataset's peak memory, and copies vs hard links.
 
 (a) `bronchopt make-dataset` on the default phantom (seed 0, 6 generations, 0.5 mm), benchmark mode,
-    200 x 200, 60 pairs, 1 and 2 workers, under `/usr/bin/time -v`: wall time and the peak resident
-    memory of the parent and of the largest child (each worker holds its own case and Embree scene).
+    200 x 200, 60 pairs, 1 and 2 workers: wall time and maximum resident set size under
+    `/usr/bin/time -v` (the largest single process it waited for), and the peak of the summed resident
+    memory of all its processes sampled from /proc (each worker holds its own case and Embree scene).
 (b) writing a case's files into a dataset as copies (the policy now) vs hard links (before): time per
     case (median of 5) and bytes, next to the time of the whole dataset.
 Results go to benchmarks/results/dataset_faults.txt.
@@ -38,13 +39,43 @@ def _time_v(args: list[str]) -> tuple[float, float, str]:
     return wall, rss_kb / 1024, r.stderr
 
 
-def _children_peak(args: list[str]) -> float:
-    """The largest peak RSS (MiB) among the process tree, from resource usage of the waited children:
-    run the command in a Python child that reports RUSAGE_CHILDREN (the max over its children)."""
-    code = ("import resource, subprocess, sys; subprocess.run([sys.executable, '-m', 'bronchopt.cli', *sys.argv[1:]],"
-            " check=True, capture_output=True); print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, check=True)
-    return int(r.stdout.strip()) / 1024
+def _tree_rss_mib(root: int) -> float:
+    """Summed VmRSS (MiB) of `root` and every descendant, from /proc."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            parents[int(stat.parent.name)] = int(fields[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    tree, frontier = {root}, [root]
+    while frontier:
+        kids = [p for p, pp in parents.items() if pp in frontier and p not in tree]
+        tree.update(kids)
+        frontier = kids
+    total = 0
+    for pid in tree:
+        try:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            continue
+    return total / 1024
+
+
+def _tree_peak(args: list[str]) -> float:
+    """Peak of the summed resident memory (MiB) of the command and all its processes (workers, the
+    forkserver), sampled every 0.2 s."""
+    proc = subprocess.Popen([sys.executable, "-m", "bronchopt.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    peak = 0.0
+    while proc.poll() is None:
+        peak = max(peak, _tree_rss_mib(proc.pid))
+        time.sleep(0.2)
+    if proc.returncode != 0:
+        raise SystemExit(f"make-dataset failed ({proc.returncode})")
+    return peak
 
 
 def main() -> None:
@@ -63,9 +94,9 @@ def main() -> None:
             args = ["make-dataset", str(tmp / "p0"), "--out", str(out), "--pairs", "60", "--workers", str(workers)]
             wall, rss, _ = _time_v(args)
             shutil.rmtree(out)
-            child = _children_peak(args) if workers > 1 else float("nan")
+            tree = _tree_peak(args)
             shutil.rmtree(out)
-            rows.append((workers, wall, rss, child))
+            rows.append((workers, wall, rss, tree))
         copy_ms, link_ms = [], []
         for _ in range(5):
             for how, acc in (("copy", copy_ms), ("link", link_ms)):
@@ -81,9 +112,9 @@ def main() -> None:
                 shutil.rmtree(dst)
     med = lambda v: sorted(v)[len(v) // 2]
     lines += ["", "(a) make-dataset, default phantom seed 0 (6 generations, 0.5 mm), benchmark, 200x200, 60 pairs",
-              f"{'workers':>8}{'wall s':>9}{'peak RSS MiB (largest process)':>32}{'largest child MiB':>20}"]
-    for w, wall, rss, child in rows:
-        lines.append(f"{w:>8}{wall:>9.1f}{rss:>32.0f}{child:>20.0f}")
+              f"{'workers':>8}{'wall s':>9}{'time -v max RSS MiB':>22}{'peak summed RSS of all processes MiB':>40}"]
+    for w, wall, rss, tree in rows:
+        lines.append(f"{w:>8}{wall:>9.1f}{rss:>22.0f}{tree:>40.0f}")
     total = sum(sizes.values())
     lines += ["", "(b) case files into a dataset: " + ", ".join(f"{n} {s / 1e6:.2f} MB" for n, s in sizes.items())
               + f" (total {total / 1e6:.2f} MB)",

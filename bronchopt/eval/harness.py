@@ -255,10 +255,15 @@ def _describe(method) -> tuple[dict | None, list[str]]:
     describe = getattr(method, "describe", None)
     if not callable(describe):
         return None, []
-    d = describe() or {}
-    config = d.get("config")
-    config = None if config is None else json.loads(json.dumps(config, default=str))
-    return config, [str(w) for w in d.get("weights") or ()]
+    try:
+        d = describe() or {}
+        config = d.get("config")
+        config = None if config is None else json.loads(json.dumps(config, default=str))
+        weights = [str(w) for w in d.get("weights") or ()]
+    except Exception as e:
+        raise InputError(f"The method's describe() failed ({one_line(e)}), so its provenance cannot be "
+                         f"recorded.") from None
+    return config, [w for w in weights if Path(w).is_file()]  # a weight file it did not load is not hashed
 
 
 def _settings(dataset: BenchmarkDataset, method_name: str, options: dict) -> dict:

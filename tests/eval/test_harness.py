@@ -360,3 +360,22 @@ def test_provenance_and_rerun_give_the_same_numbers(bench, tmp_path, capsys, met
     assert _rows_without_ms(again / "pairs.csv") == _rows_without_ms(first / "pairs.csv")
     assert main(["evaluate", "--rerun", str(first), "--out", str(first)]) == 2
     assert "must differ" in capsys.readouterr().err
+
+
+def test_provenance_records_the_methods_config_and_weight_hashes(bench, tmp_path):
+    from bronchopt.provenance import sha256_file
+
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"not really weights")
+
+    class Described(_Truth):
+        def describe(self):
+            return {"config": {"size": 64, "path": tmp_path}, "weights": [weights]}
+
+    register_method("described-for-test", lambda: Described(bench))
+    summary = evaluate(bench, "described-for-test", tmp_path / "r", workers=1, figures=0, progress=False,
+                       max_pairs=2)
+    prov = json.loads((tmp_path / "r" / "summary.json").read_text())["provenance"]
+    assert prov == summary["provenance"]
+    assert prov["config"] == {"size": 64, "path": str(tmp_path)}
+    assert prov["weights"] == {str(weights): sha256_file(weights)}
