@@ -363,6 +363,7 @@ def evaluate(dataset_root: str | Path, method_name: str, out: str | Path, worker
         raise InputError(f"{dataset.root}: the dataset has no pairs to evaluate.")
     options = {"pairs": max_pairs, "figures": figures, "blank": bool(blank)}
     settings = _settings(dataset, method_name, options)
+    created = not out.exists()
     state, kept = _prepare_out(out, settings, resume)
     if state == "finished":
         return json.loads((out / "summary.json").read_text())
@@ -372,12 +373,19 @@ def evaluate(dataset_root: str | Path, method_name: str, out: str | Path, worker
     wanted = {(p.case, p.pair_id) for p in pairs}
     kept = {k: r for k, r in kept.items() if k in wanted}
     todo = [p for p in pairs if (p.case, p.pair_id) not in kept]
-    with open(out / PARTIAL / "pairs.jsonl", "a") as log:
-        for r in iter_pairs(dataset, method_name, todo, workers=workers, progress=progress, blank=blank,
-                            done=len(kept)):
-            kept[(r.case, r.pair_id)] = r
-            log.write(json.dumps(r.to_json()) + "\n")
-            log.flush()
+    try:
+        with open(out / PARTIAL / "pairs.jsonl", "a") as log:
+            for r in iter_pairs(dataset, method_name, todo, workers=workers, progress=progress, blank=blank,
+                                done=len(kept)):
+                kept[(r.case, r.pair_id)] = r
+                log.write(json.dumps(r.to_json()) + "\n")
+                log.flush()
+    except BaseException:
+        if not kept:  # nothing to resume: leave no state behind
+            _clear_outputs(out)
+            if created and not any(out.iterdir()):
+                out.rmdir()
+        raise
     results = [kept[(p.case, p.pair_id)] for p in pairs]
 
     write_text(out / "pairs.csv", csv_text(results))

@@ -102,6 +102,7 @@ def test_strict_turns_a_failure_into_exit_3(ds, tmp_path, capsys):
 @pytest.mark.parametrize("damage, words", [
     ("truncated pairs.csv", "pairs.csv"),
     ("400x400 image", "calibration.json says 64 x 64"),
+    ("corrupt png data", "corrupt or unreadable PNG"),  # found only when decoded, during the run
 ])
 def test_bad_dataset_files_give_exit_2_and_no_results(ds, tmp_path, capsys, damage, words):
     from bronchopt.images import encode_png
@@ -111,8 +112,13 @@ def test_bad_dataset_files_give_exit_2_and_no_results(ds, tmp_path, capsys, dama
     if damage == "truncated pairs.csv":
         data = (case / "pairs.csv").read_bytes()
         ds_replace(case / "pairs.csv", data[: len(data) // 4])
-    else:
+    elif damage == "400x400 image":
         ds_replace(sorted((case / "images").iterdir())[5], encode_png(np.zeros((400, 400, 3), np.uint8)))
+    else:
+        first = sorted((case / "images").iterdir())[0]
+        data = bytearray(first.read_bytes())
+        data[60:-20] = bytes(len(data) - 80)  # zlib stream zeroed; signature, IHDR and IEND intact
+        ds_replace(first, bytes(data))
     out = tmp_path / "r"
     assert main(["evaluate", str(root), "--method", "init", "--out", str(out), "--workers", "1"]) == 2
     err = capsys.readouterr().err
