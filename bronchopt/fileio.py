@@ -81,3 +81,15 @@ def read_json(path: str | Path):
         raise InputError(f"{path}: cannot read it ({e.strerror or e}).") from None
     except (UnicodeDecodeError, ValueError) as e:
         raise InputError(f"{path}: not valid JSON, truncated or corrupt ({e}).") from None
+
+
+def read_json_dict(path: str | Path) -> dict | None:
+    """The JSON object in `path`, or None when the file is missing, unreadable, not JSON or not an object
+    (for state files whose absence or damage only means "start over")."""
+    from bronchopt.errors import InputError
+
+    try:
+        d = read_json(path)
+    except InputError:
+        return None
+    return d if isinstance(d, dict) else None

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
+from bronchopt.anatomy.mesh import load_mesh
 from bronchopt.anatomy.sdf import SDFGrid
 from bronchopt.dataset.reader import BenchmarkDataset, DatasetCase, load_dataset
 from bronchopt.dataset.sampling import LEVELS, MAX_DISTANCE, level_of, pose_distance_np
@@ -147,11 +147,7 @@ def _check_poses_and_levels(case: DatasetCase, report: Report) -> None:
 
 
 def _check_renders(ds: BenchmarkDataset, case: DatasetCase, frame_ids: list[int], report: Report) -> None:
-    try:
-        mesh = trimesh.load(case.dir / "mesh.ply", process=False, force="mesh")
-    except Exception as e:  # trimesh raises many types for a corrupt file
-        raise InputError(f"{case.dir / 'mesh.ply'}: cannot read the mesh ({e}).") from None
-    raycaster = Raycaster.from_mesh(mesh)
+    raycaster = Raycaster.from_mesh(load_mesh(case.dir / "mesh.ply"))
     pair_of = {p.frame_id: p for p in case.pairs}
     for frame_id in frame_ids:
         report.frames_checked += 1
