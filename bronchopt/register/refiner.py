@@ -7,7 +7,9 @@ DESIGN §3), minimising
     L(T) = lambda_r * L_render(d(T), d_e) + lambda_s * L_sdf(s(T))            (`losses.py`)
 
 with `d(T)` from `DepthRenderer` (exact gradients and per-pixel Jacobians w.r.t. the pose) and `s(T)`
-the trilinear SDF at the camera centre. Two optimisers:
+the trilinear SDF at the camera centre. The loss at one level is an `Objective`: a pure function of
+the poses (and, for LM, their residual model) built per call from the target, `T_init` and the
+level, so that no state passes between calls. Two steppers take it (`STEPPERS`):
 
 - `adam` — the paper's first-order steps: autograd through the renderer and the loss (either render
   term). The paper setting is `RefinerConfig.paper()`: MS-SSIM, 3 outer iterations x 3 steps.
@@ -37,7 +39,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -188,7 +190,10 @@ class RefineResult:
 
 
 @dataclass(frozen=True)
-class _Level:
+class Level:
+    """The target of one coarse-to-fine level: the camera at that size and the target depth sampled at
+    its pixels."""
+
     camera: Camera
     target: torch.Tensor  # (1, h, w) float32, 0 where unknown
     target_valid: torch.Tensor  # (1, h, w) bool
@@ -201,153 +206,99 @@ class _Eval:
     hess: torch.Tensor | None = None  # (B, 6, 6) float64
 
 
-class Refiner:
-    """The DiffRend refiner for one case.
+class CastClock:
+    """Seconds spent in Embree casts during one call (call-local, so that calls never share it)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the objective needs of a case: its differentiable renderer and SDF tensors (read only)."""
+
+    renderer: DepthRenderer
+    sdf: torch.Tensor
+    world_to_index: torch.Tensor
+    sdf_step: float
+
+    @classmethod
+    def of(cls, renderer: DepthRenderer, sdf: SDFGrid) -> "Scene":
+        grid, world_to_index = sdf.torch(dtype=torch.float64)
+        return cls(renderer, grid, world_to_index, 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min()))
+
+
+def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: int) -> Level:
+    """The target depth `(H, W)` (positive where known; 0 or non-finite: unknown) at `size` px wide."""
+    d = torch.as_tensor(np.asarray(target_depth) if not isinstance(target_depth, torch.Tensor)
+                        else target_depth).to(torch.float32)
+    if d.shape != (camera.height, camera.width):
+        raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
+    valid = torch.isfinite(d) & (d > 0)
+    d = torch.where(valid, d, torch.zeros_like(d))
+    h = max(1, int(round(size * camera.height / camera.width)))
+    cam = camera.resized(size, h)
+    if (h, size) == tuple(d.shape):
+        return Level(cam, d[None], valid[None])
+    # Bilinear at the coarse pixels' centres (the `Camera.resized` mapping is align_corners=False),
+    # i.e. point samples like the rendered depth, so that the true depth matches the render at the
+    # true pose; a coarse pixel is known only where its four neighbours are.
+    m = valid.to(torch.float32)[None, None]
+    num = torch.nn.functional.interpolate(d[None, None], size=(h, size), mode="bilinear", align_corners=False)
+    den = torch.nn.functional.interpolate(m, size=(h, size), mode="bilinear", align_corners=False)
+    known = den > 0.999
+    out = torch.where(known, num / den.clamp_min(1e-6), torch.zeros_like(num))
+    return Level(cam, out[:, 0], known[:, 0])
+
+
+class Objective:
+    """The refiner's loss at one level, for one call: poses `(B, 4, 4)` float64 -> cost `(B,)`, and
+    optionally the Levenberg-Marquardt model (gradient and Gauss-Newton matrix w.r.t. a right
+    increment). Everything it reads is fixed at construction (the target, `T_init`, whether the prior
+    is on), so evaluating it changes nothing but `clock`; two objectives never interfere.
 
     Args:
-        renderer: differentiable depth of the case's mesh (build once per case).
-        sdf: the case's SDF grid (negative inside the lumen).
-        config: settings; see `RefinerConfig`.
+        scene: the case's renderer and SDF.
+        config: the refiner's settings (loss weights, Huber delta, priors, trust region).
+        level: the target at this level's size.
+        T_init: (4, 4) float64 the tracked pose the prior and the trust region refer to.
+        prior_on: whether the tracker prior is part of this level's loss.
+        clock: where the seconds of Embree casts are added (a fresh one if None).
     """
 
-    def __init__(self, renderer: DepthRenderer, sdf: SDFGrid, config: RefinerConfig = RefinerConfig()) -> None:
-        self.renderer = renderer
+    def __init__(self, scene: Scene, config: "RefinerConfig", level: Level, T_init: torch.Tensor,
+                 prior_on: bool, clock: CastClock | None = None) -> None:
+        self.scene = scene
         self.config = config
-        self._sdf, self._world_to_index = sdf.torch(dtype=torch.float64)
-        self._sdf_step = 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min())
-        self._cast_s = 0.0
-        self._prior_on = False
+        self.level = level
+        self.T_init = T_init
+        self.prior_on = prior_on and (config.prior_rot > 0 or config.prior_trans > 0)
+        self.clock = CastClock() if clock is None else clock
 
-    # ----------------------------------------------------------------------------------------------
-    def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
-               camera: Camera) -> RefineResult:
-        """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
+    # --- the loss ---------------------------------------------------------------------------------
+    def cost(self, T: torch.Tensor) -> torch.Tensor:
+        """(B,) float64 loss of poses `T (B, 4, 4)`, inf where not finite."""
+        return self.evaluate(T).cost
 
-        `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
-        depth); 0 or non-finite values mark unknown pixels.
-        """
-        cfg = self.config
-        t_start = time.perf_counter()
-        self._cast_s = 0.0
-        T0 = _as_pose(T_init)
-        self._T_init = T0
-        levels = [self._level(target_depth, camera, size) for size in cfg.sizes]
-        final = levels[-1]
-
-        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
-        visited = _Visited()
-        for k in range(cfg.outer):
-            for li, (level, n_steps) in enumerate(zip(levels, cfg.steps)):
-                first = k == 0 and li == 0  # only the first level records its starting poses
-                self._prior_on = self._prior_at(li)
-                step = self._lm if cfg.optimizer == "lm" else self._adam
-                T, cost = step(T, level, n_steps, visited, final=level.camera == final.camera, first=first)
-                if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
-                    T = T[torch.argsort(cost)[: cfg.keep_starts]]
-        t_opt = time.perf_counter()
-        cast_opt = self._cast_s
-
-        self._prior_on = self._prior_at(len(levels) - 1)
-        poses, losses = visited.poses(), visited.losses()
-        unknown = torch.isnan(losses)
-        if unknown.any():
-            losses[unknown] = self._evaluate(poses[unknown], final).cost
-        best = int(torch.argmin(losses))  # the first minimum: the initial pose wins ties
-        traj, loss_np = poses.numpy(), losses.numpy()
-        if best != len(traj) - 1:
-            traj = np.concatenate([traj, traj[best:best + 1]])
-            loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
-        t_end = time.perf_counter()
-        timings = {"cast_s": self._cast_s, "optimise_s": (t_opt - t_start) - cast_opt,
-                   "select_s": t_end - t_opt}
-        return RefineResult(pose=traj[-1].copy(), trajectory=traj, losses=loss_np, timings=timings)
-
-    def loss(self, T_world_cam: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
-             camera: Camera, size: int | None = None, T_init: np.ndarray | torch.Tensor | None = None
-             ) -> np.ndarray:
-        """The refiner's loss `(B,)` of poses `(B, 4, 4)` or `(4, 4)` at `size` px (default: the finest
-        level), the quantity `refine` selects its result by; the tracker prior (where it is on at the
-        finest level) is taken w.r.t. `T_init` (default: the first pose)."""
-        T = _as_pose(T_world_cam)
-        T = T[None] if T.ndim == 2 else T
-        level = self._level(target_depth, camera, self.config.sizes[-1] if size is None else size)
-        self._T_init = T[0] if T_init is None else _as_pose(T_init)
-        self._prior_on = self._prior_at(len(self.config.sizes) - 1)
-        return self._evaluate(T, level).cost.numpy()
-
-    # ----------------------------------------------------------------------------------------------
-    def _level(self, target_depth, camera: Camera, size: int) -> _Level:
-        d = torch.as_tensor(np.asarray(target_depth) if not isinstance(target_depth, torch.Tensor)
-                            else target_depth).to(torch.float32)
-        if d.shape != (camera.height, camera.width):
-            raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
-        valid = torch.isfinite(d) & (d > 0)
-        d = torch.where(valid, d, torch.zeros_like(d))
-        h = max(1, int(round(size * camera.height / camera.width)))
-        cam = camera.resized(size, h)
-        if (h, size) == tuple(d.shape):
-            return _Level(cam, d[None], valid[None])
-        # Bilinear at the coarse pixels' centres (the `Camera.resized` mapping is align_corners=False),
-        # i.e. point samples like the rendered depth, so that the true depth matches the render at the
-        # true pose; a coarse pixel is known only where its four neighbours are.
-        m = valid.to(torch.float32)[None, None]
-        num = torch.nn.functional.interpolate(d[None, None], size=(h, size), mode="bilinear", align_corners=False)
-        den = torch.nn.functional.interpolate(m, size=(h, size), mode="bilinear", align_corners=False)
-        known = den > 0.999
-        out = torch.where(known, num / den.clamp_min(1e-6), torch.zeros_like(num))
-        return _Level(cam, out[:, 0], known[:, 0])
-
-    def _cast(self, T: torch.Tensor, camera: Camera) -> torch.Tensor:
-        """Hit triangle ids `(B, H, W)` at poses `T (B, 4, 4)`: only the ids, which is all the
-        re-intersection needs (cheaper than `Raycaster.cast`, which also gathers normals)."""
-        t0 = time.perf_counter()
-        B, H, W = T.shape[0], camera.height, camera.width
-        Tn = T.detach().to(torch.float32).numpy()
-        rays = self.renderer.rays(camera, torch.float32, torch.device("cpu"))[0].numpy()  # (HW, 3)
-        dirs = np.matmul(rays[None], Tn[:, :3, :3].transpose(0, 2, 1)).reshape(-1, 3)
-        origins = np.repeat(Tn[:, :3, 3], H * W, axis=0)
-        _, tri = self.renderer.raycaster.intersect(origins, dirs)
-        self._cast_s += time.perf_counter() - t0
-        return torch.from_numpy(tri.reshape(B, H, W))
-
-    def _render_cost(self, depth, valid, level: _Level) -> torch.Tensor:
-        cfg = self.config
-        if cfg.render_loss == "msssim":
-            return msssim_render_loss(depth, valid, level.target, level.target_valid, sigma=cfg.msssim_sigma)
-        return logdepth_render_loss(depth, valid, level.target, level.target_valid,
-                                    delta=cfg.huber_delta, miss=cfg.miss_residual)
-
-    def _sdf_value(self, T: torch.Tensor) -> torch.Tensor:
-        return sample_sdf(T[:, :3, 3], self._sdf, self._world_to_index)
-
-    def _sdf_gradient(self, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """SDF `(B,)` at the camera centres and its world gradient `(B, 3)` (central differences over a
-        tenth of a voxel, exact inside a trilinear cell), in one sampling call."""
-        h = self._sdf_step
-        offsets = torch.cat([torch.zeros(1, 3, dtype=T.dtype), h * torch.eye(3, dtype=T.dtype),
-                             -h * torch.eye(3, dtype=T.dtype)])
-        s = sample_sdf(T[:, None, :3, 3] + offsets, self._sdf, self._world_to_index)
-        return s[:, 0], (s[:, 1:4] - s[:, 4:7]) / (2 * h)
-
-    def _evaluate(self, T: torch.Tensor, level: _Level, with_model: bool = False) -> _Eval:
-        """Loss of poses `T (B, 4, 4)` float64 at one level; with the LM model (gradient and Gauss-Newton
-        matrix w.r.t. a right increment) if asked."""
-        cfg = self.config
-        tri = self._cast(T, level.camera)
+    def evaluate(self, T: torch.Tensor, with_model: bool = False) -> _Eval:
+        """Loss of poses `T (B, 4, 4)` float64; with the LM model (gradient and Gauss-Newton matrix
+        w.r.t. a right increment) if asked."""
+        cfg, level = self.config, self.level
+        tri = self._cast(T)
         with torch.no_grad():
-            dr = self.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
-            render = self._render_cost(dr.depth, dr.valid, level).to(torch.float64)
+            dr = self.scene.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
+            render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
             if with_model:
                 s, grad_s = self._sdf_gradient(T)
             else:
                 s = self._sdf_value(T)
             f, f1, f2 = sdf_loss_derivatives(s, cfg.sdf)
-            cost = cfg.lambda_r * render + cfg.lambda_s * f + self._prior(T)
+            cost = cfg.lambda_r * render + cfg.lambda_s * f + self.prior(T)
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
                 return _Eval(cost)
-            grad, hess = self._render_model(dr, level)
-            self._add_prior_model(T, grad, hess)
+            grad, hess = self._render_model(dr)
+            self.add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so
             # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
             a = (T[:, :3, :3].transpose(1, 2) @ grad_s[..., None]).squeeze(-1)
@@ -355,48 +306,97 @@ class Refiner:
             hess[:, :3, :3] += cfg.lambda_s * f2.clamp_min(0.0)[:, None, None] * (a[:, :, None] * a[:, None, :])
         return _Eval(cost, grad, hess)
 
-    def _prior_at(self, level_index: int) -> bool:
+    def differentiable_cost(self, T: torch.Tensor) -> torch.Tensor:
+        """(B,) loss of poses `T` with autograd through the renderer (for first-order steppers)."""
         cfg = self.config
-        on = cfg.prior_levels == "all" or level_index < len(cfg.sizes) - 1
-        return on and (cfg.prior_rot > 0 or cfg.prior_trans > 0)
+        tri = self._cast(T)
+        dr = self.scene.renderer.reintersect(T.to(torch.float32), self.level.camera, tri)
+        render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
+        return (cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
+                + self.prior(T))
 
-    def _prior(self, T: torch.Tensor) -> torch.Tensor:
-        """Tracker prior `(B,)`: `prior_rot * 2 (1 - cos theta) + prior_trans * |t - t_0|^2` w.r.t. the
-        initial pose (`2 (1 - cos theta) = 3 - tr(R_0^T R)`: smooth, also for autograd at theta = 0);
-        zero at a level where it is off (`prior_levels`)."""
+    def in_trust_region(self, T: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of `T_init`."""
+        cfg = self.config
+        if cfg.max_rotation_rad == float("inf") and cfg.max_translation_mm == float("inf"):
+            return torch.ones(T.shape[0], dtype=torch.bool)
+        T0 = self.T_init
+        angle = rotation_angle(T0[None], T)
+        shift = (T[:, :3, 3] - T0[:3, 3]).norm(dim=-1)
+        return (angle <= cfg.max_rotation_rad) & (shift <= cfg.max_translation_mm)
+
+    # --- the tracker prior ------------------------------------------------------------------------
+    def prior(self, T: torch.Tensor) -> torch.Tensor:
+        """Tracker prior `(B,)`: `prior_rot * 2 (1 - cos theta) + prior_trans * |t - t_0|^2` w.r.t.
+        `T_init` (`2 (1 - cos theta) = 3 - tr(R_0^T R)`: smooth, also for autograd at theta = 0);
+        zero where it is off (`prior_on`)."""
         cfg = self.config
         cost = torch.zeros(T.shape[0], dtype=T.dtype)
-        if not self._prior_on:
+        if not self.prior_on:
             return cost
         if cfg.prior_rot > 0:
-            M = self._T_init[None, :3, :3].transpose(1, 2).to(T.dtype) @ T[:, :3, :3]
+            M = self.T_init[None, :3, :3].transpose(1, 2).to(T.dtype) @ T[:, :3, :3]
             cost = cost + cfg.prior_rot * (3.0 - torch.diagonal(M, dim1=1, dim2=2).sum(-1))
         if cfg.prior_trans > 0:
-            cost = cost + cfg.prior_trans * (T[:, :3, 3] - self._T_init[:3, 3]).square().sum(-1)
+            cost = cost + cfg.prior_trans * (T[:, :3, 3] - self.T_init[:3, 3]).square().sum(-1)
         return cost
 
-    def _add_prior_model(self, T: torch.Tensor, grad: torch.Tensor, hess: torch.Tensor) -> None:
+    def add_prior_model(self, T: torch.Tensor, grad: torch.Tensor, hess: torch.Tensor) -> None:
         """Add the prior's gradient and Gauss-Newton matrix w.r.t. a right increment, in place: with
         `M = R_0^T R`, `d tr(M exp(w^)) / dw = -2 vee((M - M^T) / 2)` (= -2 sin(theta) n), so the rotation
         part is `2 vee(skew M)`, `2 I`; the centre moves by `R v`, so the translation part is
         `2 R^T (t - t_0)`, `2 I`."""
         cfg = self.config
-        if not self._prior_on:
+        if not self.prior_on:
             return
         eye = torch.eye(3, dtype=torch.float64)
         if cfg.prior_rot > 0:
-            M = self._T_init[None, :3, :3].transpose(1, 2) @ T[:, :3, :3]
+            M = self.T_init[None, :3, :3].transpose(1, 2) @ T[:, :3, :3]
             grad[:, 3:] += 2 * cfg.prior_rot * vee(M)  # vee takes the antisymmetric part
             hess[:, 3:, 3:] += 2 * cfg.prior_rot * eye
         if cfg.prior_trans > 0:
-            dt = (T[:, :3, 3] - self._T_init[:3, 3])[..., None]
+            dt = (T[:, :3, 3] - self.T_init[:3, 3])[..., None]
             grad[:, :3] += 2 * cfg.prior_trans * (T[:, :3, :3].transpose(1, 2) @ dt).squeeze(-1)
             hess[:, :3, :3] += 2 * cfg.prior_trans * eye
 
-    def _render_model(self, dr, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
+    # --- pieces -----------------------------------------------------------------------------------
+    def _cast(self, T: torch.Tensor) -> torch.Tensor:
+        """Hit triangle ids `(B, H, W)` at poses `T (B, 4, 4)`: only the ids, which is all the
+        re-intersection needs (cheaper than `Raycaster.cast`, which also gathers normals)."""
+        t0 = time.perf_counter()
+        camera, renderer = self.level.camera, self.scene.renderer
+        B, H, W = T.shape[0], camera.height, camera.width
+        Tn = T.detach().to(torch.float32).numpy()
+        rays = renderer.rays(camera, torch.float32, torch.device("cpu"))[0].numpy()  # (HW, 3)
+        dirs = np.matmul(rays[None], Tn[:, :3, :3].transpose(0, 2, 1)).reshape(-1, 3)
+        origins = np.repeat(Tn[:, :3, 3], H * W, axis=0)
+        _, tri = renderer.raycaster.intersect(origins, dirs)
+        self.clock.seconds += time.perf_counter() - t0
+        return torch.from_numpy(tri.reshape(B, H, W))
+
+    def _render_cost(self, depth, valid) -> torch.Tensor:
+        cfg, level = self.config, self.level
+        if cfg.render_loss == "msssim":
+            return msssim_render_loss(depth, valid, level.target, level.target_valid, sigma=cfg.msssim_sigma)
+        return logdepth_render_loss(depth, valid, level.target, level.target_valid,
+                                    delta=cfg.huber_delta, miss=cfg.miss_residual)
+
+    def _sdf_value(self, T: torch.Tensor) -> torch.Tensor:
+        return sample_sdf(T[:, :3, 3], self.scene.sdf, self.scene.world_to_index)
+
+    def _sdf_gradient(self, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SDF `(B,)` at the camera centres and its world gradient `(B, 3)` (central differences over a
+        tenth of a voxel, exact inside a trilinear cell), in one sampling call."""
+        h = self.scene.sdf_step
+        offsets = torch.cat([torch.zeros(1, 3, dtype=T.dtype), h * torch.eye(3, dtype=T.dtype),
+                             -h * torch.eye(3, dtype=T.dtype)])
+        s = sample_sdf(T[:, None, :3, 3] + offsets, self.scene.sdf, self.scene.world_to_index)
+        return s[:, 0], (s[:, 1:4] - s[:, 4:7]) / (2 * h)
+
+    def _render_model(self, dr) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
         with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
-        cfg = self.config
+        cfg, level = self.config, self.level
         B = dr.depth.shape[0]
         r, common, union = logdepth_residual(dr.depth, dr.valid, level.target, level.target_valid)
         cm = common.to(r.dtype)
@@ -411,92 +411,171 @@ class Refiner:
         hess = cfg.lambda_r * (Jf * wf).transpose(1, 2) @ Jf
         return grad.to(torch.float64), hess.to(torch.float64)
 
-    # ----------------------------------------------------------------------------------------------
-    def _lm(self, T: torch.Tensor, level: _Level, n_steps: int, visited: "_Visited", final: bool, first: bool
-            ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`n_steps` Levenberg-Marquardt trials for every hypothesis in `T (B, 4, 4)`; a trial is kept
-        if it lowers the loss (the damping falls by 3), else the damping grows by 4. A hypothesis stops
-        once its step is below `_CONVERGED` (mm and rad) or its damping reaches `_MAX_DAMPING`; the
-        rest go on batched. Returns the poses and their losses at this level."""
-        cfg = self.config
-        T = T.clone()
-        ev = self._evaluate(T, level, with_model=True)
-        if first:
-            visited.add(T, ev.cost, final)
-        lam = torch.full((T.shape[0],), cfg.lm_damping, dtype=torch.float64)
-        active = torch.ones(T.shape[0], dtype=torch.bool)
-        for _ in range(n_steps):
-            idx = torch.nonzero(active).squeeze(1)
-            if len(idx) == 0:
-                break
-            xi = _lm_step(ev.grad[idx], ev.hess[idx], lam[idx], cfg.max_step_mm, cfg.max_step_rad)
-            T_try = T[idx] @ se3_exp(xi)
-            ok = torch.isfinite(T_try).flatten(1).all(1) & self._in_trust_region(T_try)
-            T_try = torch.where(ok[:, None, None], T_try, T[idx])
-            ev_try = self._evaluate(T_try, level, with_model=True)
-            better = ok & (ev_try.cost < ev.cost[idx])
-            if better.any():
-                visited.add(T_try[better], ev_try.cost[better], final)
-                kept = idx[better]
-                T[kept] = T_try[better]
-                ev.cost[kept], ev.grad[kept], ev.hess[kept] = (
-                    ev_try.cost[better], ev_try.grad[better], ev_try.hess[better])
-            lam[idx] = torch.where(better, (lam[idx] / 3.0).clamp_min(1e-6), lam[idx] * 4.0)
-            tiny = (xi[:, :3].norm(dim=1) < _CONVERGED) & (xi[:, 3:].norm(dim=1) < _CONVERGED)
-            active[idx] = ~tiny & (lam[idx] < _MAX_DAMPING)
-        return T, ev.cost
 
-    def _in_trust_region(self, T: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of the initial pose."""
-        cfg = self.config
-        if cfg.max_rotation_rad == float("inf") and cfg.max_translation_mm == float("inf"):
-            return torch.ones(T.shape[0], dtype=torch.bool)
-        T0 = self._T_init
-        angle = rotation_angle(T0[None], T)
-        shift = (T[:, :3, 3] - T0[:3, 3]).norm(dim=-1)
-        return (angle <= cfg.max_rotation_rad) & (shift <= cfg.max_translation_mm)
+Record = Callable[[torch.Tensor, torch.Tensor], None]
+"""`record(poses (N, 4, 4), costs (N,))`: called by a stepper with every iterate it keeps."""
 
-    def _adam(self, T: torch.Tensor, level: _Level, n_steps: int, visited: "_Visited", final: bool, first: bool
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`n_steps` Adam steps on `xi` for every hypothesis, `T exp(xi)`, from a fresh optimiser state;
-        a hypothesis whose loss or gradient is not finite gets no gradient. Returns the last poses and
-        their losses at this level."""
-        cfg = self.config
-        B = T.shape[0]
-        v = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
-        w = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
-        opt = torch.optim.Adam([{"params": [v], "lr": cfg.lr_trans_mm}, {"params": [w], "lr": cfg.lr_rot_rad}])
-        T_cur = T
-        for j in range(n_steps + 1):
-            with torch.enable_grad():
-                T_cur = T @ se3_exp(torch.cat([v, w], dim=-1))
-                cost = self._differentiable_cost(T_cur, level)
-            finite = torch.isfinite(cost)
-            cost_seen = torch.where(finite, cost.detach(), torch.full_like(cost, np.inf))
-            if j > 0 or first:
-                visited.add(T_cur.detach(), cost_seen, final)
-            if j == n_steps:
-                break
-            opt.zero_grad()
-            with torch.enable_grad():
-                torch.where(finite, cost, torch.zeros_like(cost)).sum().backward()
-            for p in (v, w):
-                bad = ~torch.isfinite(p.grad).all(1) | ~finite
-                p.grad[bad] = 0.0
-            v_prev, w_prev = v.detach().clone(), w.detach().clone()
-            opt.step()
-            with torch.no_grad():
-                bad = ~(torch.isfinite(v).all(1) & torch.isfinite(w).all(1))
-                v[bad], w[bad] = v_prev[bad], w_prev[bad]
-        return T_cur.detach(), cost_seen
 
-    def _differentiable_cost(self, T: torch.Tensor, level: _Level) -> torch.Tensor:
+def lm_steps(objective: Objective, T: torch.Tensor, n_steps: int, record: Record, record_start: bool
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`n_steps` Levenberg-Marquardt trials for every hypothesis in `T (B, 4, 4)`; a trial is kept
+    if it lowers the loss (the damping falls by 3), else the damping grows by 4. A hypothesis stops
+    once its step is below `_CONVERGED` (mm and rad) or its damping reaches `_MAX_DAMPING`; the
+    rest go on batched. Returns the poses and their losses at the objective's level."""
+    cfg = objective.config
+    T = T.clone()
+    ev = objective.evaluate(T, with_model=True)
+    if record_start:
+        record(T, ev.cost)
+    lam = torch.full((T.shape[0],), cfg.lm_damping, dtype=torch.float64)
+    active = torch.ones(T.shape[0], dtype=torch.bool)
+    for _ in range(n_steps):
+        idx = torch.nonzero(active).squeeze(1)
+        if len(idx) == 0:
+            break
+        xi = _lm_step(ev.grad[idx], ev.hess[idx], lam[idx], cfg.max_step_mm, cfg.max_step_rad)
+        T_try = T[idx] @ se3_exp(xi)
+        ok = torch.isfinite(T_try).flatten(1).all(1) & objective.in_trust_region(T_try)
+        T_try = torch.where(ok[:, None, None], T_try, T[idx])
+        ev_try = objective.evaluate(T_try, with_model=True)
+        better = ok & (ev_try.cost < ev.cost[idx])
+        if better.any():
+            record(T_try[better], ev_try.cost[better])
+            kept = idx[better]
+            T[kept] = T_try[better]
+            ev.cost[kept], ev.grad[kept], ev.hess[kept] = (
+                ev_try.cost[better], ev_try.grad[better], ev_try.hess[better])
+        lam[idx] = torch.where(better, (lam[idx] / 3.0).clamp_min(1e-6), lam[idx] * 4.0)
+        tiny = (xi[:, :3].norm(dim=1) < _CONVERGED) & (xi[:, 3:].norm(dim=1) < _CONVERGED)
+        active[idx] = ~tiny & (lam[idx] < _MAX_DAMPING)
+    return T, ev.cost
+
+
+def adam_steps(objective: Objective, T: torch.Tensor, n_steps: int, record: Record, record_start: bool
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`n_steps` Adam steps on `xi` for every hypothesis, `T exp(xi)`, from a fresh optimiser state;
+    a hypothesis whose loss or gradient is not finite gets no gradient. Returns the last poses and
+    their losses at the objective's level."""
+    cfg = objective.config
+    B = T.shape[0]
+    v = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
+    w = torch.zeros(B, 3, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [v], "lr": cfg.lr_trans_mm}, {"params": [w], "lr": cfg.lr_rot_rad}])
+    T_cur = T
+    for j in range(n_steps + 1):
+        with torch.enable_grad():
+            T_cur = T @ se3_exp(torch.cat([v, w], dim=-1))
+            cost = objective.differentiable_cost(T_cur)
+        finite = torch.isfinite(cost)
+        cost_seen = torch.where(finite, cost.detach(), torch.full_like(cost, np.inf))
+        if j > 0 or record_start:
+            record(T_cur.detach(), cost_seen)
+        if j == n_steps:
+            break
+        opt.zero_grad()
+        with torch.enable_grad():
+            torch.where(finite, cost, torch.zeros_like(cost)).sum().backward()
+        for p in (v, w):
+            bad = ~torch.isfinite(p.grad).all(1) | ~finite
+            p.grad[bad] = 0.0
+        v_prev, w_prev = v.detach().clone(), w.detach().clone()
+        opt.step()
+        with torch.no_grad():
+            bad = ~(torch.isfinite(v).all(1) & torch.isfinite(w).all(1))
+            v[bad], w[bad] = v_prev[bad], w_prev[bad]
+    return T_cur.detach(), cost_seen
+
+
+STEPPERS = {"lm": lm_steps, "adam": adam_steps}
+"""`RefinerConfig.optimizer` -> the stepper that runs it."""
+
+
+class Refiner:
+    """The DiffRend refiner for one case. It holds only what is fixed per case (the scene and the
+    settings); everything one call needs lives in that call's `Objective`s, so calls never interfere.
+
+    Args:
+        renderer: differentiable depth of the case's mesh (build once per case).
+        sdf: the case's SDF grid (negative inside the lumen).
+        config: settings; see `RefinerConfig`.
+    """
+
+    def __init__(self, renderer: DepthRenderer, sdf: SDFGrid, config: RefinerConfig = RefinerConfig()) -> None:
+        self.renderer = renderer
+        self.config = config
+        self.scene = Scene.of(renderer, sdf)
+
+    def objective(self, target_depth: np.ndarray | torch.Tensor, camera: Camera, T_init: np.ndarray | torch.Tensor,
+                  size: int | None = None, level_index: int | None = None, clock: CastClock | None = None
+                  ) -> Objective:
+        """The objective at `size` px (default: the finest level's) against `target_depth (H, W)`, with
+        the tracker prior w.r.t. `T_init (4, 4)` where level `level_index` (default: the last) has it."""
         cfg = self.config
-        tri = self._cast(T, level.camera)
-        dr = self.renderer.reintersect(T.to(torch.float32), level.camera, tri)
-        render = self._render_cost(dr.depth, dr.valid, level).to(torch.float64)
-        return (cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
-                + self._prior(T))
+        level = target_level(target_depth, camera, cfg.sizes[-1] if size is None else size)
+        li = len(cfg.sizes) - 1 if level_index is None else level_index
+        return Objective(self.scene, cfg, level, _as_pose(T_init), self._prior_at(li), clock)
+
+    def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
+               camera: Camera, starts: np.ndarray | torch.Tensor | None = None) -> RefineResult:
+        """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
+
+        `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
+        depth); 0 or non-finite values mark unknown pixels. `starts (S, 4, 4)`: extra starting poses
+        (e.g. hypotheses) after the config's rotations of `T_init`; the prior and the trust region
+        still refer to `T_init`.
+        """
+        cfg = self.config
+        t_start = time.perf_counter()
+        clock = CastClock()
+        T0 = _as_pose(T_init)
+        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size), T0, self._prior_at(li), clock)
+                      for li, size in enumerate(cfg.sizes)]
+        final = objectives[-1]
+
+        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
+        if starts is not None:
+            extra = _as_pose(starts).reshape(-1, 4, 4)
+            T = torch.cat([T, extra[final.in_trust_region(extra)]])
+        visited = _Visited()
+        step = STEPPERS[cfg.optimizer]
+        for k in range(cfg.outer):
+            for li, (objective, n_steps) in enumerate(zip(objectives, cfg.steps)):
+                first = k == 0 and li == 0  # only the first level records its starting poses
+                at_final = objective.level.camera == final.level.camera
+                T, cost = step(objective, T, n_steps, lambda p, c, f=at_final: visited.add(p, c, f), first)
+                if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
+                    T = T[torch.argsort(cost)[: cfg.keep_starts]]
+        t_opt = time.perf_counter()
+        cast_opt = clock.seconds
+
+        poses, losses = visited.poses(), visited.losses()
+        unknown = torch.isnan(losses)
+        if unknown.any():
+            losses[unknown] = final.cost(poses[unknown])
+        best = int(torch.argmin(losses))  # the first minimum: the initial pose wins ties
+        traj, loss_np = poses.numpy(), losses.numpy()
+        if best != len(traj) - 1:
+            traj = np.concatenate([traj, traj[best:best + 1]])
+            loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        t_end = time.perf_counter()
+        timings = {"cast_s": clock.seconds, "optimise_s": (t_opt - t_start) - cast_opt,
+                   "select_s": t_end - t_opt}
+        return RefineResult(pose=traj[-1].copy(), trajectory=traj, losses=loss_np, timings=timings)
+
+    def loss(self, T_world_cam: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
+             camera: Camera, size: int | None = None, T_init: np.ndarray | torch.Tensor | None = None
+             ) -> np.ndarray:
+        """The refiner's loss `(B,)` of poses `(B, 4, 4)` or `(4, 4)` at `size` px (default: the finest
+        level), the quantity `refine` selects its result by; the tracker prior (where it is on at the
+        finest level) is taken w.r.t. `T_init` (default: the first pose)."""
+        T = _as_pose(T_world_cam)
+        T = T[None] if T.ndim == 2 else T
+        return self.objective(target_depth, camera, T[0] if T_init is None else T_init, size).cost(T).numpy()
+
+    def _prior_at(self, level_index: int) -> bool:
+        cfg = self.config
+        on = cfg.prior_levels == "all" or level_index < len(cfg.sizes) - 1
+        return on and (cfg.prior_rot > 0 or cfg.prior_trans > 0)
 
 
 class _Visited:

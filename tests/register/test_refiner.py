@@ -3,13 +3,15 @@ best-visited guarantee, finiteness from hopeless starts, the paper preset."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.geometry.se3 import se3_exp
-from bronchopt.register.refiner import Refiner, RefinerConfig
+from bronchopt.register.refiner import Refiner, RefinerConfig, lm_steps
 from tests.register.conftest import centerline_poses, true_depth
 
 
@@ -141,22 +143,82 @@ def test_trust_region_bounds_every_visited_pose(small_case, renderer, camera):
         assert translation_error_mm(T, T0) <= 1.0 + 1e-9
 
 
-def test_tracker_prior_gradient_matches_finite_differences(small_case, renderer):
+def test_tracker_prior_gradient_matches_finite_differences(small_case, renderer, camera):
     ref = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=0.7, prior_trans=0.3, prior_levels="all"))
     torch.manual_seed(0)
-    ref._T_init = se3_exp(torch.randn(6, dtype=torch.float64))
-    ref._prior_on = True
-    T = ref._T_init[None] @ se3_exp(0.5 * torch.randn(1, 6, dtype=torch.float64))
+    T_init = se3_exp(torch.randn(6, dtype=torch.float64))
+    obj = ref.objective(np.ones((camera.height, camera.width)), camera, T_init)
+    assert obj.prior_on
+    T = T_init[None] @ se3_exp(0.5 * torch.randn(1, 6, dtype=torch.float64))
     grad, hess = torch.zeros(1, 6, dtype=torch.float64), torch.zeros(1, 6, 6, dtype=torch.float64)
-    ref._add_prior_model(T, grad, hess)
+    obj.add_prior_model(T, grad, hess)
     fd = []
     for i in range(6):
         e = torch.zeros(1, 6, dtype=torch.float64)
         e[0, i] = 1e-6
-        fd.append(float((ref._prior(T @ se3_exp(e)) - ref._prior(T @ se3_exp(-e)))[0] / 2e-6))
+        fd.append(float((obj.prior(T @ se3_exp(e)) - obj.prior(T @ se3_exp(-e)))[0] / 2e-6))
     np.testing.assert_allclose(grad[0].numpy(), fd, rtol=1e-5, atol=1e-8)
-    assert float(ref._prior(ref._T_init[None])[0]) == 0.0
+    assert float(obj.prior(T_init[None])[0]) == 0.0
     np.testing.assert_allclose(torch.diagonal(hess[0]).numpy(), [0.6] * 3 + [1.4] * 3)
+
+
+def _reference_targets(renderer, camera, T_gt):
+    """The targets `refiner_reference.npz` was made with: the true depth, and for odd k a noisy one at
+    another scale."""
+    out = []
+    for k, T in enumerate(T_gt):
+        d = true_depth(renderer, T, camera)
+        noisy = d * np.exp(0.1 * np.random.default_rng(k).normal(size=d.shape)).astype(np.float32) * 0.3
+        out.append(d if k % 2 == 0 else noisy)
+    return out
+
+
+@pytest.mark.parametrize("name,config", [
+    ("default", RefinerConfig()), ("paper", RefinerConfig.paper(sizes=(64,))),
+    ("multistart", RefinerConfig(start_angles_rad=(0.3,), sizes=(24, 48), steps=(6, 4), keep_starts=0, prior_trans=0.05))])
+def test_results_match_the_poses_of_the_refiner_before_its_split(small_case, renderer, camera, name, config):
+    # refiner_reference.npz was written by the refiner as it was before the objective/stepper split
+    # (one class with per-call state on `self`); the split must not change a single result.
+    # It was made on one torch thread: float32 reductions (Adam's autograd) depend on the thread count.
+    ref = np.load(Path(__file__).parent / "data" / "refiner_reference.npz")
+    refiner = Refiner(renderer, small_case.sdf, config)
+    targets = _reference_targets(renderer, camera, ref["T_gt"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for T0, d, expected in zip(ref["T0"], targets, ref[name]):
+            np.testing.assert_allclose(refiner.refine(T0, d, camera).pose, expected, atol=1e-9)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_interleaved_refinements_do_not_interfere(small_case, renderer, camera):
+    cfg = RefinerConfig(prior_trans=0.05)
+    refiner = Refiner(renderer, small_case.sdf, cfg)
+    rng = np.random.default_rng(12)
+    gts = centerline_poses(small_case, n=2, seed=13)
+    T0s = [torch.from_numpy(_perturb(T, 2.0, 0.15, rng)) for T in gts]
+    targets = [true_depth(renderer, T, camera) for T in gts]
+
+    def run(order):
+        """Both problems' levels, stepped in `order` (a sequence of problem indices per level)."""
+        objs = [[refiner.objective(targets[p], camera, T0s[p], size=s, level_index=li) for li, s in enumerate(cfg.sizes)]
+                for p in range(2)]
+        T = [T0s[p][None].clone() for p in range(2)]
+        for li, n in enumerate(cfg.steps):
+            for p in order:
+                T[p], _ = lm_steps(objs[p][li], T[p], n, lambda *a: None, False)
+                refiner.loss(T0s[1 - p], targets[1 - p], camera)  # a stray call between steps changes nothing
+        return T
+
+    alone = [run([0])[0], run([1])[1]]
+    together = run([0, 1])
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    # and whole refinements are unchanged by another call in between
+    first = refiner.refine(T0s[0], targets[0], camera).pose
+    refiner.refine(T0s[1], targets[1], camera)
+    np.testing.assert_array_equal(refiner.refine(T0s[0], targets[0], camera).pose, first)
 
 
 def test_a_strong_prior_holds_the_pose_and_the_coarse_prior_leaves_the_final_level_free(small_case, renderer, camera):
