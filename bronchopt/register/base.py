@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import importlib
 import math
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Callable, Iterator, Protocol
 
 import numpy as np
 
@@ -60,6 +62,22 @@ class RegistrationResult:
     confidence: float = float("nan")
 
 
+class Timer:
+    """Seconds per stage, accumulated: `with timer("render_s"): ...`; `timer.seconds` is the dict for
+    `RegistrationResult.timings` (stages given at construction start with those values)."""
+
+    def __init__(self, **initial: float) -> None:
+        self.seconds: dict[str, float] = dict(initial)
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0
+
+
 class Method(Protocol):
     """A registration method. It may also offer `describe() -> dict` with keys `config` (its resolved
     settings, JSON-serialisable) and `weights` (the weight files it loaded), recorded as provenance."""
@@ -69,22 +87,17 @@ class Method(Protocol):
 
 MethodFactory = Callable[[], Method]
 
-# Built-in methods: name -> "module:factory", imported on first use.
+# Built-in methods: name -> "module:factory", imported on first use. A `variant` factory is one per
+# module, given the method's name (its table of settings is `VARIANTS` there).
+_DIFFREND = ("diffrend", "diffrend-best", "diffrend-oracle")
+_PIPELINE = ("bronchopt", "bronchopt-no-diffrend", "bronchopt-mlp-diffrend", "bronchopt-mlp", "bronchopt-untuned",
+             "bronchopt-untuned-no-diffrend", "bronchopt-untuned-mlp-diffrend", "bronchopt-untuned-mlp",
+             "bronchopt-oracle")
 _BUILTIN: dict[str, str] = {
     "init": "bronchopt.register.init:InitMethod",
-    "diffrend": "bronchopt.register.diffrend:diffrend",
-    "diffrend-best": "bronchopt.register.diffrend:diffrend_best",
-    "diffrend-oracle": "bronchopt.register.diffrend:diffrend_oracle",
     "offsetnet": "bronchopt.register.offsetnet:offsetnet",
-    "bronchopt": "bronchopt.register.pipeline:bronchopt",
-    "bronchopt-no-diffrend": "bronchopt.register.pipeline:bronchopt_no_diffrend",
-    "bronchopt-mlp-diffrend": "bronchopt.register.pipeline:bronchopt_mlp_diffrend",
-    "bronchopt-mlp": "bronchopt.register.pipeline:bronchopt_mlp",
-    "bronchopt-untuned": "bronchopt.register.pipeline:bronchopt_untuned",
-    "bronchopt-untuned-no-diffrend": "bronchopt.register.pipeline:bronchopt_untuned_no_diffrend",
-    "bronchopt-untuned-mlp-diffrend": "bronchopt.register.pipeline:bronchopt_untuned_mlp_diffrend",
-    "bronchopt-untuned-mlp": "bronchopt.register.pipeline:bronchopt_untuned_mlp",
-    "bronchopt-oracle": "bronchopt.register.pipeline:bronchopt_oracle",
+    **dict.fromkeys(_DIFFREND, "bronchopt.register.diffrend:variant"),
+    **dict.fromkeys(_PIPELINE, "bronchopt.register.pipeline:variant"),
 }
 _REGISTERED: dict[str, MethodFactory] = {}
 
@@ -113,7 +126,8 @@ def make_method(name: str) -> Method:
     if name in _REGISTERED:
         return _REGISTERED[name]()
     if name in _BUILTIN:
-        return _import(_BUILTIN[name])()
+        spec = _BUILTIN[name]
+        return _import(spec)(name) if spec.endswith(":variant") else _import(spec)()
     if ":" in name:
         return _import(name)()
     raise InputError(f"Unknown method {name!r}; available: {', '.join(available_methods())} "

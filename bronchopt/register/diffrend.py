@@ -1,7 +1,7 @@
 """The DiffRend refiner as registration methods for `bronchopt evaluate` (paper Table 3's "D" alone).
 
     diffrend         depth estimated from the RGB frame, the paper's refiner (Adam on 1 - MS-SSIM,
-                     3 outer rounds x 3 steps; `RefinerConfig.paper()`)
+                     3 repeats x 3 steps; `RefinerConfig.paper()`)
     diffrend-best    depth estimated from the RGB frame, the default (benchmark-chosen) refiner:
                      multi-start coarse-to-fine Levenberg-Marquardt (`RefinerConfig()`)
     diffrend-oracle  the true depth at the true pose instead of the estimate, with the settings of
@@ -18,6 +18,7 @@ case's state, first frame of a case only), `depth_s` (estimating the depth), `ca
 from __future__ import annotations
 
 import time
+from dataclasses import asdict, dataclass
 from typing import Callable, Literal
 
 import numpy as np
@@ -26,8 +27,10 @@ import torch
 from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
 from bronchopt.images import rgb_to_tensor
-from bronchopt.register.base import Frame, RegistrationResult
+from bronchopt.register.base import Frame, RegistrationResult, Timer
+from bronchopt.register.hypotheses import HypothesisConfig, Hypotheses
 from bronchopt.register.refiner import Refiner, RefinerConfig
+from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
 
@@ -35,47 +38,41 @@ DepthEstimator = Callable[[torch.Tensor], torch.Tensor]
 """`(B, 3, H, W) float [0, 1] -> (B, H', W')` positive relative depth (the depth network's interface)."""
 
 
-class DiffRendMethod:
-    """Registration by the DiffRend refiner alone, from the initial pose.
+class DepthSource:
+    """The depth a frame offers the refiner and the verifier: the monocular `estimate` from its RGB
+    (the packaged depth network unless given an estimator, loaded on first use) or, for an oracle,
+    its `oracle` true depth.
 
     Args:
-        config: the refiner's settings.
-        depth: `estimate` (a monocular estimate from the frame's RGB) or `oracle` (the frame's true depth).
+        kind: `estimate` or `oracle`.
         estimator: the depth estimator to use; None loads the packaged one on first use.
     """
 
-    def __init__(self, config: RefinerConfig, depth: Literal["estimate", "oracle"] = "estimate",
-                 estimator: DepthEstimator | None = None) -> None:
-        if depth not in ("estimate", "oracle"):
-            raise ValueError(f"depth must be 'estimate' or 'oracle', got {depth!r}")
-        self.config = config
-        self.depth = depth
-        self.needs_true_depth = depth == "oracle"
+    def __init__(self, kind: Literal["estimate", "oracle"] = "estimate", estimator: DepthEstimator | None = None) -> None:
+        if kind not in ("estimate", "oracle"):
+            raise ValueError(f"depth must be 'estimate' or 'oracle', got {kind!r}")
+        self.kind = kind
         self._estimator = estimator
-        self._refiners: dict[str, Refiner] = {}
+        self._loaded_shipped = False
 
-    def refiner_for(self, case: Case) -> tuple[Refiner, float]:
-        """The case's refiner (built on first use) and the seconds spent building it now."""
-        key = str(case.root)
-        if key in self._refiners:
-            return self._refiners[key], 0.0
-        t0 = time.perf_counter()
-        # Embree's non-robust traversal casts ~25 % faster; the few rays it lets slip through a shared
-        # edge (4 in 18.6 M on ATM_001, `benchmarks/bench_render.py`) do not move an optimiser.
-        refiner = Refiner(DepthRenderer(Raycaster.from_mesh(case.mesh, robust=False)), case.sdf, self.config)
-        self._refiners[key] = refiner
-        return refiner, time.perf_counter() - t0
+    def weights(self) -> list[str]:
+        """The weight files this source loads (the packaged network's, unless given an estimator)."""
+        from bronchopt.models.depth_net import SHIPPED_CHECKPOINT
 
-    def target_depth(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
-        """The depth the refiner aligns to: the estimate from the frame's RGB (or the true depth)."""
-        if self.depth == "oracle":
+        shipped = self.kind == "estimate" and (self._estimator is None or self._loaded_shipped)
+        return [str(SHIPPED_CHECKPOINT)] if shipped else []
+
+    def __call__(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
+        """`(H, W)` depth of `frame` for `camera` (relative for an estimate, mm for the oracle)."""
+        if self.kind == "oracle":
             if frame.true_depth is None:
-                raise ValueError("diffrend-oracle needs the frame's true depth (frame.true_depth is None)")
+                raise ValueError("an oracle method needs the frame's true depth (frame.true_depth is None)")
             return frame.true_depth
         if self._estimator is None:
             from bronchopt.models.depth_net import load_depth_estimator
 
             self._estimator = load_depth_estimator()
+            self._loaded_shipped = True
         rgb = rgb_to_tensor(frame.rgb)[None]
         with torch.no_grad():
             d = self._estimator(rgb)[0].to(torch.float32)
@@ -84,27 +81,121 @@ class DiffRendMethod:
                                                 mode="bilinear", align_corners=False)[0, 0]
         return d
 
-    def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
-        refiner, setup_s = self.refiner_for(case)
+
+@dataclass
+class CaseParts:
+    """What registration needs of one case: the Embree scene, the refiner on it, the verifier on the
+    same scene and the hypothesis generator (None when off). Build with `CaseParts.build`."""
+
+    raycaster: Raycaster
+    refiner: Refiner
+    verifier: Verifier
+    hypotheses: Hypotheses | None
+
+    @classmethod
+    def build(cls, case: Case, refiner: RefinerConfig, verifier: VerifierConfig,
+              hypotheses: HypothesisConfig | None) -> "CaseParts":
+        # Embree's non-robust traversal casts ~25 % faster; the few rays it lets slip through a shared
+        # edge (4 in 18.6 M on ATM_001, `benchmarks/bench_render.py`) do not move an optimiser.
+        raycaster = Raycaster.from_mesh(case.mesh, robust=False)
+        ref = Refiner(DepthRenderer(raycaster), case.sdf, refiner)
+        return cls(raycaster, ref, Verifier(ref.scene, refiner, verifier),
+                   None if hypotheses is None else Hypotheses(case.tree, hypotheses))
+
+    def starts(self, evidence: Evidence, camera: Camera) -> np.ndarray | None:
+        """The hypotheses near `evidence.T_init` that join the refiner's starts (`(K, 4, 4)`): all
+        scored at the coarse size in one batch, the best that differ kept. None when off or none near."""
+        if self.hypotheses is None:
+            return None
+        C = self.hypotheses.candidates(evidence.T_init)
+        if len(C) == 0:
+            return None
+        scores = self.verifier.score(C, evidence, camera, size=self.hypotheses.config.coarse_size)
+        kept = self.hypotheses.select(C, scores)
+        return kept if len(kept) else None
+
+    def refine(self, evidence: Evidence, camera: Camera, T_start: np.ndarray | None = None,
+               hypotheses: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """The refiner from `T_start (4, 4)` (default `evidence.T_init`) and, if `hypotheses`, the
+        hypotheses near `T_init`: its result `(4, 4)`, trajectory `(N, 4, 4)` and timings
+        (`hypotheses_s` and the refiner's)."""
         t0 = time.perf_counter()
-        target = self.target_depth(frame, camera)
+        starts = self.starts(evidence, camera) if hypotheses else None
         t1 = time.perf_counter()
-        result = refiner.refine(T_init, target, camera)
-        t2 = time.perf_counter()
-        timings = {"setup_s": setup_s, "depth_s": t1 - t0, **result.timings, "refine_s": t2 - t1}
-        return RegistrationResult(pose=result.pose, trajectory=result.trajectory, timings=timings)
+        T0 = evidence.T_init if T_start is None else T_start
+        result = self.refiner.refine(T0, evidence.depth, camera, starts=starts)
+        return result.pose, result.trajectory, {"hypotheses_s": t1 - t0, **result.timings}
 
 
-def diffrend() -> DiffRendMethod:
-    """`diffrend`: estimated depth, the paper's refiner settings."""
-    return DiffRendMethod(RefinerConfig.paper(), depth="estimate")
+class DiffRendMethod:
+    """Registration by the DiffRend refiner alone, from the initial pose, judged by the verifier.
+
+    Per frame: the frame's depth (estimate or true); if the frame carries evidence, the hypotheses
+    near `T_init` (when on) are scored at the coarse size and the best few that differ join the
+    refiner's starts; the verifier then chooses between `T_init` and the refiner's result
+    (`Verifier.decide`), so the result never scores worse than `T_init`.
+
+    Args:
+        config: the refiner's settings.
+        depth: `estimate` (a monocular estimate from the frame's RGB) or `oracle` (the frame's true depth).
+        estimator: the depth estimator to use; None loads the packaged one on first use.
+        hypotheses: the anatomy-aware hypotheses' settings, None: off.
+        verifier: the verifier's settings.
+    """
+
+    def __init__(self, config: RefinerConfig, depth: Literal["estimate", "oracle"] = "estimate",
+                 estimator: DepthEstimator | None = None, hypotheses: HypothesisConfig | None = None,
+                 verifier: VerifierConfig = VerifierConfig()) -> None:
+        self.config = config
+        self.depth = DepthSource(depth, estimator)
+        self.hypotheses = hypotheses
+        self.verifier = verifier
+        self.needs_true_depth = depth == "oracle"
+        self._parts: dict[str, CaseParts] = {}
+
+    def describe(self) -> dict:
+        """Provenance: the resolved settings and the weight files used."""
+        return {"config": {"refiner": asdict(self.config), "depth": self.depth.kind,
+                           "hypotheses": None if self.hypotheses is None else asdict(self.hypotheses),
+                           "verifier": asdict(self.verifier)},
+                "weights": self.depth.weights()}
+
+    def parts_for(self, case: Case) -> tuple[CaseParts, float]:
+        """The case's parts (built on first use) and the seconds spent building them now."""
+        key = str(case.root)
+        if key in self._parts:
+            return self._parts[key], 0.0
+        t0 = time.perf_counter()
+        self._parts[key] = CaseParts.build(case, self.config, self.verifier, self.hypotheses)
+        return self._parts[key], time.perf_counter() - t0
+
+    def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
+        parts, setup_s = self.parts_for(case)
+        T_init = np.asarray(T_init, dtype=np.float64)
+        timer = Timer(setup_s=setup_s)
+        with timer("depth_s"):
+            evidence = Evidence(self.depth(frame, camera), T_init, frame.rgb)
+        if not parts.verifier.has_evidence(evidence):
+            return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
+                                      confidence=0.0)
+        with timer("refine_s"):
+            pose, trajectory, refine_timings = parts.refine(evidence, camera)
+        with timer("verify_s"):
+            decision = parts.verifier.decide(np.stack([T_init, pose]), evidence, camera)
+        if decision.index == 0 and not np.array_equal(trajectory[-1], T_init):
+            trajectory = np.concatenate([trajectory, T_init[None]])
+        return RegistrationResult(pose=decision.pose, trajectory=trajectory, timings={**timer.seconds, **refine_timings},
+                                  confidence=decision.confidence)
 
 
-def diffrend_best() -> DiffRendMethod:
-    """`diffrend-best`: estimated depth, the benchmark-chosen refiner settings."""
-    return DiffRendMethod(RefinerConfig(), depth="estimate")
+VARIANTS: dict[str, dict] = {
+    "diffrend": dict(config=RefinerConfig.paper(), depth="estimate"),
+    "diffrend-best": dict(config=RefinerConfig(), depth="estimate"),
+    "diffrend-oracle": dict(config=RefinerConfig(), depth="oracle"),
+}
+"""The DiffRend methods (see the module docstring): name -> `DiffRendMethod` arguments."""
 
 
-def diffrend_oracle() -> DiffRendMethod:
-    """`diffrend-oracle`: the true depth, the settings of diffrend-best."""
-    return DiffRendMethod(RefinerConfig(), depth="oracle")
+def variant(name: str) -> DiffRendMethod:
+    """The DiffRend method called `name` (a key of `VARIANTS`)."""
+    return DiffRendMethod(**VARIANTS[name])

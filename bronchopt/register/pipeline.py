@@ -2,13 +2,17 @@
 a closed loop, and the ablations of the paper's Table 3.
 
     F_I = E(frame)                                   once per frame
-    d_e = depth estimate of the frame                once per frame (for the refiner)
-    T = T_init
-    for k in range(outer):                           paper k = 3
-        d_k = render(T);  F_d = E(d_k)               re-rendered at the refined pose every round
-        T = PoseOpt(F_I, F_d, d_k, T)  (i steps)     paper i = 3 (the MLP head: 1, single shot)
-        T = DiffRend(T, d_e)           (j steps)     paper j = 3; skipped without the refiner
+    d_e = depth estimate of the frame                once per frame (the refiner's and verifier's evidence)
+    T = T_init                                       a blank frame (no evidence) returns T_init
+    for k in range(rounds):                          paper k = 3
+        d_k = render(T);  F_d = E(d_k)               re-rendered at the current pose every round
+        steps = PoseOpt(F_I, F_d, d_k, T)  (i steps) paper i = 3 (the MLP head: 1, single shot)
+        R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner
+        T = verifier.decide([T, *steps, R])          replaces T only if the verifier prefers a candidate
     every intermediate pose goes into the trajectory
+
+So the loop cannot walk away: the current pose is itself a candidate, and each round's result replaces
+it only if it scores lower (`register/verify.py`), whatever the head or the refiner proposes.
 
 Ablations (Table 3: encoder E fine-tuned or not, pose head PoseOpt or MLP, refiner D on or off):
 
@@ -43,7 +47,7 @@ standing still. The paper's loop (k = i = j = 3) is `PipelineConfig.paper()`.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -57,11 +61,13 @@ from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.images import rgb_to_tensor
 from bronchopt.models.depth_net import resize_rgb
 from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
-from bronchopt.register.base import Frame, RegistrationResult
-from bronchopt.register.diffrend import DepthEstimator, DiffRendMethod
+from bronchopt.register.base import Frame, RegistrationResult, Timer
+from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
+from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
+from bronchopt.register.verify import Evidence, VerifierConfig
 
-__all__ = ["PipelineConfig", "BronchOptPipeline", "shipped_pipeline"]
+__all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "shipped_pipeline", "variant"]
 
 
 @dataclass(frozen=True)
@@ -69,27 +75,33 @@ class PipelineConfig:
     """The nested loop's settings.
 
     Attributes:
-        outer: rounds k of (pose network -> refiner); paper 3, default 1 (see the module docstring).
+        rounds: rounds k of (pose network -> refiner -> verifier); paper 3 (see the module docstring
+            for the default). The only outer-round count of registration: `RefinerConfig.repeats` is the
+            refiner's own schedule repeats within one call.
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
         refiner: the refiner's settings (j = its steps).
-        depth: what the refiner aligns to: the `estimate` from the frame, or the `oracle` true depth.
+        depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
+        hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
+        verifier: the verifier's settings.
     """
 
-    outer: int = 1
+    rounds: int = 1
     pose_steps: int | None = None
     refine: bool = True
     refiner: RefinerConfig = field(default_factory=RefinerConfig)
     depth: Literal["estimate", "oracle"] = "estimate"
+    hypotheses: HypothesisConfig | None = None
+    verifier: VerifierConfig = field(default_factory=VerifierConfig)
 
     def __post_init__(self) -> None:
-        if self.outer < 1 or (self.pose_steps is not None and self.pose_steps < 0):
-            raise ValueError("outer must be >= 1 and pose_steps >= 0")
+        if self.rounds < 1 or (self.pose_steps is not None and self.pose_steps < 0):
+            raise ValueError("rounds must be >= 1 and pose_steps >= 0")
 
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
-        base = dict(outer=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(outer=1))
+        base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1))
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
@@ -97,69 +109,85 @@ class PipelineConfig:
 
 
 class BronchOptPipeline:
-    """Registration by the nested loop (see the module docstring).
+    """Registration by the nested loop (see the module docstring), built from its parts.
 
     Args:
         encoder: the Broncho Encoder (frozen, eval mode).
         head: the pose head (`PoseNet` or `PoseMLP`) trained on that encoder's features.
         size: side of the square frames the head was trained at (the frame is resized to it).
         config: the loop's settings.
-        estimator: the depth estimator for the refiner; None loads the shipped one on first use.
+        estimator: the depth estimator; None loads the shipped one on first use.
+        weights: the weight files the encoder and head came from (for `describe`).
     """
 
     def __init__(self, encoder: BronchoEncoder, head: nn.Module, size: int, config: PipelineConfig = PipelineConfig(),
-                 estimator: DepthEstimator | None = None) -> None:
+                 estimator: DepthEstimator | None = None, weights: list[str] | None = None) -> None:
         if size % encoder.config.patch_size:
             raise ValueError(f"size {size} is not a multiple of the encoder's patch size {encoder.config.patch_size}")
         self.encoder = encoder.eval()
         self.head = head.eval()
         self.size = size
         self.config = config
-        self.needs_true_depth = config.refine and config.depth == "oracle"
-        self._diffrend = DiffRendMethod(config.refiner, depth=config.depth, estimator=estimator)
+        self.needs_true_depth = config.depth == "oracle"
+        self.depth = DepthSource(config.depth, estimator)
+        self._weights = list(weights or [])
+        self._parts: dict[str, CaseParts] = {}
+
+    def describe(self) -> dict:
+        """Provenance: the resolved settings and the weight files used."""
+        return {"config": {**asdict(self.config), "size": self.size},
+                "weights": self._weights + self.depth.weights()}
+
+    def parts_for(self, case: Case) -> tuple[CaseParts, float]:
+        """The case's scene, refiner, verifier and hypotheses (built on first use), seconds spent now."""
+        key = str(case.root)
+        if key in self._parts:
+            return self._parts[key], 0.0
+        t0 = time.perf_counter()
+        cfg = self.config
+        self._parts[key] = CaseParts.build(case, cfg.refiner, cfg.verifier, cfg.hypotheses)
+        return self._parts[key], time.perf_counter() - t0
 
     @torch.no_grad()
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
         cfg = self.config
-        timings = dict.fromkeys(("setup_s", "encode_frame_s", "depth_s", "render_s", "encode_depth_s", "pose_s",
-                                 "refine_s"), 0.0)
-        refiner, timings["setup_s"] = self._diffrend.refiner_for(case)
-        raycaster = refiner.renderer.raycaster
+        parts, setup_s = self.parts_for(case)
+        timer = Timer(setup_s=setup_s)
+        T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
-        t0 = time.perf_counter()
-        rgb = rgb_to_tensor(frame.rgb)[None]
-        F_I = self.encoder(rgb_to_input(resize_rgb(rgb, self.size))).features
-        t1 = time.perf_counter()
-        timings["encode_frame_s"] = t1 - t0
-        target = None
-        if cfg.refine:
-            target = self._diffrend.target_depth(frame, camera)
-            timings["depth_s"] = time.perf_counter() - t1
+        with timer("encode_frame_s"):
+            F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
+        with timer("depth_s"):
+            evidence = Evidence(self.depth(frame, camera), T_init, frame.rgb)
+        if not parts.verifier.has_evidence(evidence):
+            return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
+                                      confidence=0.0)
 
-        T = torch.tensor(np.array(T_init, dtype=np.float64))[None]
-        trajectory = [T[0].numpy().copy()]
-        for _ in range(cfg.outer):
-            t = time.perf_counter()
-            depth = raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
-            timings["render_s"] += time.perf_counter() - t
-            t = time.perf_counter()
-            F_d = self.encoder(depth_to_input(depth)).features
-            timings["encode_depth_s"] += time.perf_counter() - t
-            t = time.perf_counter()
-            it = self.head.iterate_features(F_I, F_d, depth, T, cam, steps=cfg.pose_steps)
-            T = it.pose
-            trajectory += [p[0].numpy().copy() for p in it.poses]
-            timings["pose_s"] += time.perf_counter() - t
+        T, trajectory = T_init, [T_init]
+        for k in range(cfg.rounds):
+            with timer("render_s"):
+                d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
+            with timer("encode_depth_s"):
+                F_d = self.encoder(depth_to_input(d_k)).features
+            with timer("pose_s"):
+                it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
+                steps = [p[0].numpy().copy() for p in it.poses]
+            candidates = [T, *steps]
+            trajectory += steps
             if cfg.refine:
-                t = time.perf_counter()
-                res = refiner.refine(T[0], target, camera)
-                T = torch.from_numpy(res.pose)[None]
-                trajectory.extend(res.trajectory[1:])
-                timings["refine_s"] += time.perf_counter() - t
-        pose = T[0].numpy().copy()
-        if not np.array_equal(trajectory[-1], pose):
-            trajectory.append(pose)
-        return RegistrationResult(pose=pose, trajectory=np.stack(trajectory), timings=timings)
+                with timer("refine_s"):
+                    start = steps[-1] if steps else T
+                    R, visited, _ = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
+                candidates.append(R)
+                trajectory += list(visited[1:])
+            with timer("verify_s"):
+                T = parts.verifier.decide(np.stack(candidates), evidence, camera).pose
+        with timer("verify_s"):
+            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera)
+        if not np.array_equal(trajectory[-1], decision.pose):
+            trajectory.append(decision.pose)
+        return RegistrationResult(pose=decision.pose, trajectory=np.stack(trajectory), timings=timer.seconds,
+                                  confidence=decision.confidence)
 
 
 # --- the shipped methods --------------------------------------------------------------------------
@@ -177,44 +205,28 @@ def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Liter
     from bronchopt.models.pose_net import load_pose_head
 
     weights = Path(weights)
-    enc = load_encoder(weights / _ENCODERS[encoder])
-    net, size = load_pose_head(weights / _HEADS[(encoder, head)])
-    return BronchOptPipeline(enc, net, size, PipelineConfig(refine=refine, **config))
+    files = [weights / _ENCODERS[encoder], weights / _HEADS[(encoder, head)]]
+    enc = load_encoder(files[0])
+    net, size = load_pose_head(files[1])
+    return BronchOptPipeline(enc, net, size, PipelineConfig(refine=refine, **config), weights=[str(f) for f in files])
 
 
-def bronchopt() -> BronchOptPipeline:
-    """`bronchopt`: the full pipeline (fine-tuned encoder, PoseOpt, refiner)."""
-    return shipped_pipeline("tuned", "poseopt", True)
+VARIANTS: dict[str, dict] = {
+    # Table 3: encoder E, pose head, refiner D
+    "bronchopt": dict(encoder="tuned", head="poseopt", refine=True),  # the full method
+    "bronchopt-no-diffrend": dict(encoder="tuned", head="poseopt", refine=False),
+    "bronchopt-mlp-diffrend": dict(encoder="tuned", head="mlp", refine=True),  # paper "w/o PoseOpt."
+    "bronchopt-mlp": dict(encoder="tuned", head="mlp", refine=False),
+    "bronchopt-untuned": dict(encoder="untuned", head="poseopt", refine=True),
+    "bronchopt-untuned-no-diffrend": dict(encoder="untuned", head="poseopt", refine=False),
+    "bronchopt-untuned-mlp-diffrend": dict(encoder="untuned", head="mlp", refine=True),
+    "bronchopt-untuned-mlp": dict(encoder="untuned", head="mlp", refine=False),
+    # the full pipeline with the true depth as the refiner's and verifier's evidence (an upper bound)
+    "bronchopt-oracle": dict(encoder="tuned", head="poseopt", refine=True, depth="oracle"),
+}
+"""The shipped pipeline methods: name -> `shipped_pipeline` arguments."""
 
 
-def bronchopt_no_diffrend() -> BronchOptPipeline:
-    return shipped_pipeline("tuned", "poseopt", False)
-
-
-def bronchopt_mlp_diffrend() -> BronchOptPipeline:
-    return shipped_pipeline("tuned", "mlp", True)
-
-
-def bronchopt_mlp() -> BronchOptPipeline:
-    return shipped_pipeline("tuned", "mlp", False)
-
-
-def bronchopt_untuned() -> BronchOptPipeline:
-    return shipped_pipeline("untuned", "poseopt", True)
-
-
-def bronchopt_untuned_no_diffrend() -> BronchOptPipeline:
-    return shipped_pipeline("untuned", "poseopt", False)
-
-
-def bronchopt_untuned_mlp_diffrend() -> BronchOptPipeline:
-    return shipped_pipeline("untuned", "mlp", True)
-
-
-def bronchopt_untuned_mlp() -> BronchOptPipeline:
-    return shipped_pipeline("untuned", "mlp", False)
-
-
-def bronchopt_oracle() -> BronchOptPipeline:
-    """`bronchopt-oracle`: the full pipeline with the refiner on the true depth (an upper bound)."""
-    return shipped_pipeline("tuned", "poseopt", True, depth="oracle")
+def variant(name: str) -> BronchOptPipeline:
+    """The shipped pipeline method called `name` (a key of `VARIANTS`)."""
+    return shipped_pipeline(**VARIANTS[name])

@@ -12,7 +12,7 @@ the poses (and, for LM, their residual model) built per call from the target, `T
 level, so that no state passes between calls. Two steppers take it (`STEPPERS`):
 
 - `adam` — the paper's first-order steps: autograd through the renderer and the loss (either render
-  term). The paper setting is `RefinerConfig.paper()`: MS-SSIM, 3 outer iterations x 3 steps.
+  term). The paper setting is `RefinerConfig.paper()`: MS-SSIM, 3 repeats x 3 steps.
 - `lm` — Levenberg-Marquardt on the robust scale-invariant log-depth residual, with the analytic depth
   Jacobian (`d log d / d xi = J / d`, its mean over the common pixels removed, Huber IRLS weights) and a
   Gauss-Newton model of the SDF term. A step is kept only if it lowers L; otherwise the damping grows.
@@ -21,9 +21,9 @@ level, so that no state passes between calls. Two steppers take it (`STEPPERS`):
 
 Both run coarse-to-fine over image sizes (`sizes`, `steps` per size) and optionally from several starts
 (the initial pose and rotations of it about the camera's x and y axes, `start_angles_rad`), all
-hypotheses batched through one Embree call per step. The loop, for `outer` rounds:
+hypotheses batched through one Embree call per step. The loop, `repeats` times:
 
-    for k in range(outer):                 # the optimiser state restarts each round, as when the
+    for k in range(repeats):               # the optimiser state restarts each time, as when the
         for level in sizes:                # refiner is called again in the paper's nested loop
             for j in range(steps[level]):  # T <- T exp(xi_j) for every hypothesis
                 ...
@@ -91,8 +91,9 @@ class RefinerConfig:
     size may repeat: the default's first 24 px level runs every start, the second only the best one."""
     steps: tuple[int, ...] = (3, 7, 4)
     """optimiser steps at each level (per outer round); the paper's j."""
-    outer: int = 1
-    """rounds of the whole schedule, each restarting the optimiser from the last poses; the paper's k."""
+    repeats: int = 1
+    """times the whole schedule runs, each restarting the optimiser from the last poses (the paper's
+    stand-alone refiner: 3). Not the pipeline's outer rounds (`PipelineConfig.rounds`, the paper's k)."""
     lambda_r: float = 1.0
     """weight of the render term (paper: 1)."""
     lambda_s: float = 0.01
@@ -148,8 +149,8 @@ class RefinerConfig:
             raise ValueError("the lm optimizer needs render_loss='logdepth' (it works on residuals)")
         if not self.sizes or len(self.sizes) != len(self.steps):
             raise ValueError("sizes and steps must be non-empty and of equal length")
-        if min(self.sizes) < 8 or min(self.steps) < 0 or self.outer < 1:
-            raise ValueError("sizes must be >= 8 px, steps >= 0 and outer >= 1")
+        if min(self.sizes) < 8 or min(self.steps) < 0 or self.repeats < 1:
+            raise ValueError("sizes must be >= 8 px, steps >= 0 and repeats >= 1")
         if not (self.prior_rot >= 0 and self.prior_trans >= 0):
             raise ValueError("prior_rot and prior_trans must be >= 0")
         if self.prior_levels not in ("all", "coarse"):
@@ -157,11 +158,11 @@ class RefinerConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "RefinerConfig":
-        """The paper's refiner: Adam on `1 - MS-SSIM` + 0.1 L_sdf, k = 3 outer rounds of j = 3 steps, one
+        """The paper's refiner: Adam on `1 - MS-SSIM` + 0.1 L_sdf, 3 repeats of j = 3 steps, one
         start, at 128 px (the paper used 224 px on a GPU; above 96 px MS-SSIM keeps its 5 levels with a
         7 px window). The paper gives no learning rate; `lr_trans_mm`, `lr_rot_rad` were picked on the
         phantom benchmarks."""
-        base = dict(optimizer="adam", render_loss="msssim", sizes=(128,), steps=(3,), outer=3, lambda_s=0.1,
+        base = dict(optimizer="adam", render_loss="msssim", sizes=(128,), steps=(3,), repeats=3, lambda_s=0.1,
                     start_angles_rad=(), keep_starts=0)
         return cls(**{**base, **overrides})
 
@@ -538,7 +539,7 @@ class Refiner:
             T = torch.cat([T, extra[final.in_trust_region(extra)]])
         visited = _Visited()
         step = STEPPERS[cfg.optimizer]
-        for k in range(cfg.outer):
+        for k in range(cfg.repeats):
             for li, (objective, n_steps) in enumerate(zip(objectives, cfg.steps)):
                 first = k == 0 and li == 0  # only the first level records its starting poses
                 at_final = objective.level.camera == final.level.camera

@@ -37,7 +37,7 @@ def test_methods_are_registered_and_load_nothing_until_used():
     paper, best, oracle = (make_method(n) for n in ("diffrend", "diffrend-best", "diffrend-oracle"))
     assert paper.config == RefinerConfig.paper() and best.config == RefinerConfig() == oracle.config
     assert not paper.needs_true_depth and not best.needs_true_depth and oracle.needs_true_depth
-    assert paper._estimator is None and best._estimator is None
+    assert paper.depth._estimator is None and best.depth._estimator is None
 
 
 def test_a_missing_depth_network_is_an_input_error(bench, tmp_path, monkeypatch):
@@ -61,9 +61,10 @@ def test_per_case_state_is_built_once_and_timings_are_reported(bench):
     for pair in ds.pairs()[:2]:
         frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
         results.append(method.register(frame, case.anatomy(), pair.T_init, case.camera))
-    assert len(method._refiners) == 1
+    assert len(method._parts) == 1
     assert results[0].timings["setup_s"] > 0 and results[1].timings["setup_s"] == 0
-    assert {"depth_s", "cast_s", "optimise_s", "select_s", "refine_s"} <= set(results[1].timings)
+    assert {"depth_s", "cast_s", "optimise_s", "select_s", "refine_s", "verify_s"} <= set(results[1].timings)
+    assert all(0.0 <= r.confidence <= 1.0 for r in results)
     np.testing.assert_allclose(results[0].trajectory[0], ds.pairs()[0].T_init, atol=1e-12)
     with pytest.raises(ValueError, match="true depth"):
         DiffRendMethod(FAST, depth="oracle").register(frame, case.anatomy(), pair.T_init, case.camera)
@@ -81,7 +82,7 @@ def test_methods_run_through_evaluate(bench, tmp_path):
     # The estimated-depth methods, with a stand-in estimator (registered here, so in this process only).
     register_method("diffrend-best-shading-test", lambda: DiffRendMethod(FAST, estimator=shading_depth))
     register_method("diffrend-paper-shading-test",
-                    lambda: DiffRendMethod(RefinerConfig.paper(sizes=(64,), outer=1), estimator=shading_depth))
+                    lambda: DiffRendMethod(RefinerConfig.paper(sizes=(64,), repeats=1), estimator=shading_depth))
     for name in ("diffrend-best-shading-test", "diffrend-paper-shading-test"):
         s = evaluate(bench, name, tmp_path / name, figures=0, progress=False)
         on_disk = json.loads((tmp_path / name / "summary.json").read_text())

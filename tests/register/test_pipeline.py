@@ -17,6 +17,7 @@ from bronchopt.models.pose_net import PoseNet, PoseNetConfig
 from bronchopt.register.base import Frame, available_methods, check_result
 from bronchopt.register.pipeline import BronchOptPipeline, PipelineConfig
 from bronchopt.register.refiner import RefinerConfig
+from bronchopt.register.verify import Evidence
 from tests.register.test_diffrend import shading_depth
 
 torch.set_num_threads(1)
@@ -54,7 +55,7 @@ def _random(head_kind: str, seed: int = 0):
 @pytest.mark.parametrize("head_kind,refine", [("poseopt", True), ("poseopt", False), ("mlp", True)])
 def test_the_loop_keeps_every_pose_and_the_timings(bench, head_kind, refine):
     enc, head = _random(head_kind)
-    config = PipelineConfig(outer=2, refine=refine, refiner=FAST_REFINER)
+    config = PipelineConfig(rounds=2, refine=refine, refiner=FAST_REFINER)
     pipe = BronchOptPipeline(enc, head, 32, config, estimator=shading_depth)
     frame, case, pair = next(_frames(bench))
     res = check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt")
@@ -63,32 +64,58 @@ def test_the_loop_keeps_every_pose_and_the_timings(bench, head_kind, refine):
     steps = head.config.steps
     if refine:
         assert len(res.trajectory) > 1 + 2 * steps
-        assert res.timings["refine_s"] > 0 and res.timings["depth_s"] > 0
+        assert res.timings["refine_s"] > 0
     else:
-        assert len(res.trajectory) == 1 + 2 * steps
-        assert res.timings["refine_s"] == 0 and res.timings["depth_s"] == 0
-    assert res.timings["render_s"] > 0 and res.timings["pose_s"] > 0 and res.timings["encode_frame_s"] > 0
-    assert not np.allclose(res.pose, pair.T_init, atol=1e-4)
+        assert len(res.trajectory) in (1 + 2 * steps, 2 + 2 * steps)
+        assert "refine_s" not in res.timings
+    for stage in ("render_s", "pose_s", "encode_frame_s", "depth_s", "verify_s"):
+        assert res.timings[stage] > 0
+    assert 0.0 <= res.confidence <= 1.0
+    # the verifier chose: the result scores no worse than T_init
+    parts, _ = pipe.parts_for(case.anatomy())
+    evidence = Evidence(shading_depth(torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255)[0],
+                        pair.T_init, frame.rgb)
+    s = parts.verifier.score(np.stack([pair.T_init, res.pose]), evidence, case.camera)
+    assert s[1] <= s[0]
 
 
-def test_without_refiner_the_pipeline_is_the_head_loop_from_each_rendered_pose(bench):
-    """Two outer rounds of i steps equal one head loop of i steps, re-rendered, then another."""
-    enc, head = _random("poseopt", seed=1)
+def _oracle_frame(bench):
     frame, case, pair = next(_frames(bench))
-    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(outer=2, refine=False))
-    res = pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
-    one = BronchOptPipeline(enc, head, 32, PipelineConfig(outer=1, refine=False))
-    a = one.register(frame, case.anatomy(), pair.T_init, case.camera)
-    b = one.register(frame, case.anatomy(), a.pose, case.camera)
-    np.testing.assert_allclose(res.pose, b.pose, atol=1e-9)
+    return Frame(frame.case, frame.frame_id, frame.rgb, true_depth=case.depth(pair.frame_id)), case, pair
+
+
+def test_the_loop_returns_T_init_when_every_candidate_scores_worse(bench):
+    """From the true pose with the true depth, every head step scores worse: the loop must stay."""
+    enc, head = _random("poseopt", seed=1)
+    with torch.no_grad():
+        head.delta_head.weight.normal_(std=0.5)  # wild steps
+    frame, case, pair = _oracle_frame(bench)
+    T_true = case.poses[pair.frame_id]
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(rounds=2, refine=False, depth="oracle"))
+    res = pipe.register(frame, case.anatomy(), T_true, case.camera)
+    assert len(res.trajectory) > 1  # the head did propose steps
+    assert not np.allclose(res.trajectory[1], T_true, atol=1e-3)
+    np.testing.assert_array_equal(res.pose, T_true)
+    assert res.confidence == 0.0
+
+
+@pytest.mark.parametrize("value", [0, 128, 255])
+def test_a_blank_frame_returns_T_init_with_no_confidence(bench, value):
+    enc, head = _random("poseopt", seed=2)
+    frame, case, pair = next(_frames(bench))
+    blank = Frame(frame.case, frame.frame_id, np.full_like(frame.rgb, value))
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refiner=FAST_REFINER), estimator=shading_depth)
+    res = pipe.register(blank, case.anatomy(), pair.T_init, case.camera)
+    np.testing.assert_array_equal(res.pose, pair.T_init)
+    assert res.confidence == 0.0
 
 
 def test_paper_preset_runs_end_to_end_with_random_weights(bench):
     torch.manual_seed(0)
     enc = BronchoEncoder(EncoderConfig.preset("vits16"))
     head = PoseNet(PoseNetConfig.preset("paper"))
-    config = PipelineConfig.paper(refiner=RefinerConfig.paper(outer=1, sizes=(64,)))
-    assert config.outer == 3 and config.pose_steps == 3 and config.refiner.steps == (3,)
+    config = PipelineConfig.paper(refiner=RefinerConfig.paper(repeats=1, sizes=(64,)))
+    assert config.rounds == 3 and config.pose_steps == 3 and config.refiner.steps == (3,)
     pipe = BronchOptPipeline(enc, head, 224, config, estimator=shading_depth)
     frame, case, pair = next(_frames(bench))
     res = check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt-paper")
@@ -101,7 +128,7 @@ def test_bad_settings_are_errors():
     with pytest.raises(ValueError, match="patch size"):
         BronchOptPipeline(enc, head, 30)
     with pytest.raises(ValueError):
-        PipelineConfig(outer=0)
+        PipelineConfig(rounds=0)
 
 
 def test_every_table_3_method_is_registered():

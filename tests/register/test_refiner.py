@@ -77,7 +77,7 @@ def test_result_is_the_lowest_loss_pose_visited(small_case, renderer, camera, co
 
 def test_paper_preset_runs_3_rounds_of_3_steps_and_lowers_the_loss(small_case, renderer, camera):
     cfg = RefinerConfig.paper()
-    assert (cfg.optimizer, cfg.render_loss, cfg.outer, cfg.steps, cfg.lambda_r, cfg.lambda_s) == \
+    assert (cfg.optimizer, cfg.render_loss, cfg.repeats, cfg.steps, cfg.lambda_r, cfg.lambda_s) == \
         ("adam", "msssim", 3, (3,), 1.0, 0.1)
     ref = Refiner(renderer, small_case.sdf, cfg)
     T_gt = centerline_poses(small_case, n=1, seed=6)[0]

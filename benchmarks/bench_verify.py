@@ -1,0 +1,168 @@
+"""The verifier, the anatomy-aware hypotheses and the closed loop on procedural phantoms (issue 9).
+
+    .venv/bin/python benchmarks/bench_verify.py --phantom-bench DIR [--pairs N] [--part ranking,basin,...]
+
+Every setting here is chosen on phantoms (never on ATM_001). The phantom benchmark is two "deep"
+phantoms (`generate_phantom(S, PhantomConfig(generations=10, min_diameter_mm=1.0, trachea_diameter_mm=
+(13, 16), wall_irregularity=0.08))`, S = 206, 207), `prepare_case`, and `make_dataset(..., mode=
+"benchmark", seed=17, pairs_per_case=60, balanced=True)`; the first `--pairs` pairs spread evenly
+over the levels are used.
+
+(ranking) How often the verifier ranks the true pose above the best wrong candidate (a pose > 1 mm or
+    > 0.05 rad from the truth: T_init, every pose the refiner visited from T_init's starts and from the
+    hypotheses), with the true and the estimated depth, for each candidate verifier term.
+(basin) The basin study: share of pairs within 1 mm & 0.05 rad per level, mean errors and the share
+    made worse than T_init, with the true and the estimated depth, for each hypothesis family.
+Results go to benchmarks/results/verify.txt (one block per part, appended).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.dataset.sampling import spread_evenly
+from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.register.base import Frame
+from bronchopt.register.diffrend import DiffRendMethod
+from bronchopt.register.hypotheses import HypothesisConfig
+from bronchopt.register.refiner import RefinerConfig
+from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+LEVELS = ("easy", "medium", "hard")
+
+
+def _pairs(ds, n: int):
+    pairs = []
+    for level in LEVELS:
+        pairs += spread_evenly([p for p in ds.pairs() if p.level == level], n // 3)
+    return pairs
+
+
+def _errors(T, T_gt) -> tuple[float, float]:
+    return translation_error_mm(T, T_gt), rotation_error_rad(T, T_gt)
+
+
+def _precise(t, r) -> bool:
+    return t <= 1.0 and r <= 0.05
+
+
+def _frame(case, pair, true: bool) -> Frame:
+    return Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id),
+                 true_depth=case.depth(pair.frame_id) if true else None)
+
+
+def families() -> dict[str, HypothesisConfig | None]:
+    base = HypothesisConfig()
+    return {
+        "rotations about T_init's centre only (before)": None,
+        "+ centres, tangent axis": base.__class__(axes=("tangent",)),
+        "+ centres, T_init's axis": base.__class__(axes=("init",)),
+        "+ centres, both axes (default)": base,
+        "+ centres, both axes, 1 roll": base.__class__(rolls_rad=(0.0,)),
+        "+ centres, both axes, radius 5 mm": base.__class__(radius_mm=5.0),
+    }
+
+
+def basin(ds, pairs, refiner: RefinerConfig, lines: list[str], which: list[str] | None = None) -> None:
+    lines.append("(basin) share within 1 mm & 0.05 rad per level / mean trans mm, rot rad / worse than T_init; "
+                 f"refiner keep_starts={refiner.keep_starts}")
+    for name, hyp in families().items():
+        if which and not any(w in name for w in which):
+            continue
+        for depth in ("oracle", "estimate"):
+            method = DiffRendMethod(refiner, depth=depth, hypotheses=hyp)
+            rows, t0 = [], time.perf_counter()
+            for pair in pairs:
+                case = ds.cases[pair.case]
+                T_gt = case.poses[pair.frame_id]
+                res = method.register(_frame(case, pair, depth == "oracle"), case.anatomy(), pair.T_init, case.camera)
+                t, r = _errors(res.pose, T_gt)
+                t0_, r0_ = _errors(pair.T_init, T_gt)
+                worse = (t > t0_ + 1.0) or (r > r0_ + 0.05)
+                rows.append((pair.level, t, r, _precise(t, r), worse))
+            ms = 1e3 * (time.perf_counter() - t0) / len(pairs)
+            cells = []
+            for level in LEVELS + ("all",):
+                sel = [x for x in rows if level == "all" or x[0] == level]
+                cells.append(f"{level} {100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
+                             f"{np.mean([x[2] for x in sel]):.3f} w{100 * np.mean([x[4] for x in sel]):.0f}%")
+            lines.append(f"  {name:48s} {depth:8s} " + " | ".join(cells) + f" | {ms:.0f} ms/pair")
+            print(lines[-1], flush=True)
+
+
+def verifier_terms() -> dict[str, VerifierConfig]:
+    return {
+        "depth + SDF (base)": VerifierConfig(),
+        "+ prior 0.1 rad^-2": VerifierConfig(prior_rot=0.1),
+        "+ prior 0.01 mm^-2": VerifierConfig(prior_trans=0.01),
+        "+ shading 0.3": VerifierConfig(shading=0.3),
+        "+ shading 1.0": VerifierConfig(shading=1.0),
+    }
+
+
+def ranking(ds, pairs, refiner: RefinerConfig, lines: list[str]) -> None:
+    lines.append("(ranking) share of pairs where the verifier scores the true pose below every wrong candidate "
+                 "(> 1 mm or > 0.05 rad), per level")
+    for depth in ("oracle", "estimate"):
+        method = DiffRendMethod(refiner.with_(keep_starts=0), depth=depth, hypotheses=HypothesisConfig())
+        wins = {name: [] for name in verifier_terms()}
+        for pair in pairs:
+            case = ds.cases[pair.case]
+            anatomy = case.anatomy()
+            T_gt = case.poses[pair.frame_id]
+            frame = _frame(case, pair, depth == "oracle")
+            parts, _ = method.parts_for(anatomy)
+            target = method.depth(frame, case.camera)
+            evidence = Evidence(target, np.asarray(pair.T_init), frame.rgb)
+            _, traj, _ = parts.refine(evidence, case.camera)
+            wrong = [T for T in traj if not _precise(*_errors(T, T_gt))]
+            wrong = np.stack([np.asarray(pair.T_init)] + wrong[:: max(1, len(wrong) // 150)])
+            for name, vcfg in verifier_terms().items():
+                v = Verifier(parts.refiner.scene, refiner, vcfg)
+                s = v.score(np.concatenate([T_gt[None], wrong]), evidence, case.camera)
+                wins[name].append((pair.level, bool(s[0] < s[1:].min())))
+        for name, w in wins.items():
+            cells = [f"{lv} {100 * np.mean([x[1] for x in w if lv == 'all' or x[0] == lv]):3.0f}%"
+                     for lv in LEVELS + ("all",)]
+            lines.append(f"  {depth:8s} {name:24s} " + " | ".join(cells))
+            print(lines[-1], flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--phantom-bench", type=Path, required=True)
+    parser.add_argument("--pairs", type=int, default=60)
+    parser.add_argument("--part", default="ranking,basin")
+    parser.add_argument("--keep-starts", type=int, default=None)
+    parser.add_argument("--families", default="", help="comma-separated substrings of the family names")
+    parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "verify.txt")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    ds = load_dataset(args.phantom_bench)
+    pairs = _pairs(ds, args.pairs)
+    refiner = RefinerConfig() if args.keep_starts is None else RefinerConfig(keep_starts=args.keep_starts)
+    lines = machine_lines() + [f"phantom pairs: {len(pairs)} of {args.phantom_bench}"]
+    parts = args.part.split(",")
+    if "ranking" in parts:
+        ranking(ds, pairs, refiner, lines)
+    if "basin" in parts:
+        basin(ds, pairs, refiner, lines, [f for f in args.families.split(",") if f])
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.output, "a") as f:
+        f.write("\n".join(lines) + "\n\n")
+    print(f"appended to {args.output}")
+
+
+if __name__ == "__main__":
+    main()

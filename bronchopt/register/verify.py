@@ -1,0 +1,179 @@
+"""The verifier: the one judge of which candidate pose a frame supports (issue 9).
+
+    score(poses (B, 4, 4), evidence, camera) -> (B,)        LOWER is better
+
+Its base is the refiner's own render-and-compare loss at a fixed size (`VerifierConfig.size`, the
+refiner's finest level by default): the robust scale-invariant log-depth loss between the depth
+rendered at each pose and the frame's depth (estimate or true), plus the SDF barrier that keeps the
+camera in the lumen (`refiner.Objective`, with the prior off). Optional terms, each kept only where it
+paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
+
+- `prior_rot`, `prior_trans`: the tracker prior w.r.t. `T_init` (a MAP score);
+- `shading`: the brightness a point light at the tip must produce, `albedo * cos(incidence) / r^2`,
+  against the frame's linearised grey level, with the same scale-invariant robust log loss (the
+  unknown albedo and exposure become a per-image offset in log).
+
+Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
+always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
+replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence (`has_evidence`: not blank, black or saturated) and
+it scores at least `min_gain` below it. Its confidence is `1 - exp(-gain / noise)` (0 when
+`T_init` is kept): how much better than `T_init` the result scores relative to the score's noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bronchopt.geometry.camera import Camera
+from bronchopt.register.losses import logdepth_render_loss
+from bronchopt.register.refiner import Objective, RefinerConfig, Scene, target_level
+
+
+@dataclass(frozen=True)
+class VerifierConfig:
+    """Settings of the verifier; chosen on procedural phantoms (`benchmarks/bench_verify.py`)."""
+
+    size: int | None = None
+    """width (px) the candidates are rendered at; None: the refiner's finest level."""
+    prior_rot: float = 0.0
+    """weight (per rad^2) of the tracker prior on the rotation, as in `RefinerConfig.prior_rot` (0: off)."""
+    prior_trans: float = 0.0
+    """weight (per mm^2) of the tracker prior on the camera centre (0: off)."""
+    shading: float = 0.0
+    """weight of the shading-consistency term (0: off)."""
+    gamma: float = 2.2
+    """display gamma of the frames (the shading term linearises the image with it)."""
+    min_gain: float = 0.0
+    """a candidate replaces `T_init` only if it scores at least this much lower (score units)."""
+    noise: float = 0.01
+    """score scale of the confidence `1 - exp(-gain / noise)`."""
+    blank_std: float = 2.0
+    """a frame whose grey level varies less than this (std, 0-255) carries no evidence."""
+    dark_level: float = 8.0
+    """a frame whose pixels are at most this (or at least 255 minus it) on 99 % carries no evidence."""
+
+    def __post_init__(self) -> None:
+        if self.size is not None and self.size < 8:
+            raise ValueError("size must be >= 8 px")
+        if min(self.prior_rot, self.prior_trans, self.shading, self.min_gain) < 0 or self.noise <= 0:
+            raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What a frame offers the verifier.
+
+    Attributes:
+        depth: (H, W) the frame's depth (an estimate at any scale, or the true depth in mm); 0 or
+            non-finite where unknown.
+        T_init: (4, 4) float64 the tracked pose (T_world_cam, mm).
+        rgb: (H, W, 3) uint8 the frame, or None (then the shading term and the blank check are off).
+    """
+
+    depth: np.ndarray | torch.Tensor
+    T_init: np.ndarray
+    rgb: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The verifier's choice among candidates.
+
+    Attributes:
+        index: index of the chosen candidate (0 = `T_init`).
+        pose: (4, 4) float64 the chosen pose.
+        scores: (N,) float64 every candidate's score (lower is better).
+        confidence: 0-1 (0 when `T_init` is kept).
+    """
+
+    index: int
+    pose: np.ndarray
+    scores: np.ndarray
+    confidence: float
+
+
+class Verifier:
+    """Scores candidate poses of one case against a frame's evidence (lower is better).
+
+    Args:
+        scene: the case's renderer and SDF (`Refiner.scene`).
+        refiner: the refiner's settings (the loss's Huber delta, miss cost, SDF weights, finest size).
+        config: the verifier's own settings.
+    """
+
+    def __init__(self, scene: Scene, refiner: RefinerConfig = RefinerConfig(),
+                 config: VerifierConfig = VerifierConfig()) -> None:
+        self.scene = scene
+        self.config = config
+        self.size = refiner.sizes[-1] if config.size is None else config.size
+        self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
+                                               prior_levels="all", max_rotation_rad=float("inf"),
+                                               max_translation_mm=float("inf"))
+
+    def score(self, poses: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera,
+              size: int | None = None) -> np.ndarray:
+        """(B,) float64 scores of `poses (B, 4, 4)` (or (4, 4)) T_world_cam for a frame of `camera`;
+        lower is better, +inf where not finite. `size`: render width other than the verifier's own
+        (the coarse scoring of hypotheses; decisions always use the verifier's size)."""
+        T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
+        T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
+        level = target_level(evidence.depth, camera, self.size if size is None else size)
+        objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
+        cost = objective.cost(T)
+        if self.config.shading > 0 and evidence.rgb is not None:
+            cost = cost + self.config.shading * self._shading(T, evidence.rgb, level.camera)
+        return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
+
+    def has_evidence(self, evidence: Evidence) -> bool:
+        """False for a blank (uniform), black or saturated frame, or a depth with no known pixel."""
+        d = np.asarray(evidence.depth, dtype=np.float64)
+        if not (np.isfinite(d) & (d > 0)).any():
+            return False
+        if evidence.rgb is None:
+            return True
+        grey = np.asarray(evidence.rgb, dtype=np.float64).mean(-1)
+        cfg = self.config
+        dark = np.mean(grey <= cfg.dark_level)
+        bright = np.mean(grey >= 255 - cfg.dark_level)
+        return bool(grey.std() >= cfg.blank_std and dark < 0.99 and bright < 0.99)
+
+    def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera) -> Decision:
+        """Choose among `candidates (N, 4, 4)`, the first of which is the incumbent (`T_init`, or the
+        current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`
+        and the frame has evidence; else the incumbent. The confidence is relative to the incumbent."""
+        C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
+        if not self.has_evidence(evidence):
+            return Decision(0, C[0].copy(), np.full(len(C), np.nan), 0.0)
+        scores = self.score(C, evidence, camera)
+        best = int(np.argmin(scores))  # the first minimum: T_init wins ties
+        gain = float(scores[0] - scores[best]) if np.isfinite(scores[best]) else 0.0
+        if not np.isfinite(scores[0]):
+            gain = np.inf if np.isfinite(scores[best]) else 0.0
+        if best == 0 or gain < self.config.min_gain:
+            return Decision(0, C[0].copy(), scores, 0.0)
+        return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
+
+    def _shading(self, T: torch.Tensor, rgb: np.ndarray, camera: Camera) -> torch.Tensor:
+        """(B,) robust scale-invariant log difference between the predicted irradiance
+        `cos(incidence) / r^2` of a point light at the camera centre and the frame's linear grey level
+        at `camera`'s size (clipped pixels are unknown)."""
+        from bronchopt.images import rgb_to_tensor
+
+        img = rgb_to_tensor(np.ascontiguousarray(rgb))[None].mean(1, keepdim=True)  # (1, 1, H, W) [0, 1]
+        img = torch.nn.functional.interpolate(img, size=(camera.height, camera.width), mode="area")[:, 0]
+        known = (img > 0.03) & (img < 0.97)
+        linear = torch.where(known, img.clamp_min(1e-6) ** self.config.gamma, torch.zeros_like(img))
+        hits = self.scene.renderer.raycaster.cast(T, camera)
+        rays = camera.ray_directions(dtype=torch.float32)
+        ray_len = torch.linalg.vector_norm(rays, dim=-1)
+        n_cam = hits.normals_cam(T)
+        n_dot_d = n_cam[..., 0] * rays[..., 0] + n_cam[..., 1] * rays[..., 1] + n_cam[..., 2]
+        cos = (-n_dot_d / ray_len).clamp_min(0.0)
+        r = hits.depth * ray_len
+        pred = cos / r.clamp_min(1e-3).square()
+        valid = (hits.depth > 0) & (cos > 0.05)
+        # the same robust scale-invariant log comparison as the depth term, on irradiance
+        return logdepth_render_loss(pred, valid, linear, known).to(torch.float64)
