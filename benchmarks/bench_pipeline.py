@@ -49,7 +49,7 @@ PAPER = {  # all pairs of the paper's benchmark: mean trans mm, mean rot rad, su
     "bronchopt-mlp": (5.50, 0.26, 68.7), "bronchopt-mlp-diffrend": (5.03, 0.25, 85.5),
     "bronchopt-no-diffrend": (2.87, 0.19, 93.0),
 }
-STAGES = ("encode_frame_s", "depth_s", "render_s", "encode_depth_s", "pose_s", "refine_s")
+STAGES = ("encode_frame_s", "depth_s", "render_s", "encode_depth_s", "pose_s", "refine_s", "verify_s")
 
 
 def latency_section(bench: Path, n: int) -> list[str]:
@@ -166,11 +166,11 @@ def settings_section(bench: Path, results: Path, max_pairs: int, reuse: bool = F
 
     three = RefinerConfig(start_angles_rad=(), keep_starts=0, sizes=(32, 64), steps=(2, 1))  # j = 3 LM steps
     variants = {  # label -> (method name, pipeline settings)
-        "k=1, refiner 3 LM steps": ("pipeline-k1", dict(outer=1, refiner=three)),
-        "k=2, refiner 3 LM steps": ("pipeline-k2", dict(outer=2, refiner=three)),
-        "k=3, refiner 3 LM steps": ("pipeline-k3", dict(outer=3, refiner=three)),
-        "k=3, refiner diffrend-best": ("pipeline-k3-best-refiner", dict(outer=3, refiner=RefinerConfig())),
-        "k=1, refiner diffrend-best (default)": ("pipeline-k1-best-refiner", dict(outer=1, refiner=RefinerConfig())),
+        "k=1, refiner 3 LM steps": ("pipeline-k1", dict(rounds=1, refiner=three)),
+        "k=2, refiner 3 LM steps": ("pipeline-k2", dict(rounds=2, refiner=three)),
+        "k=3, refiner 3 LM steps": ("pipeline-k3", dict(rounds=3, refiner=three)),
+        "k=3, refiner diffrend-best": ("pipeline-k3-best-refiner", dict(rounds=3, refiner=RefinerConfig())),
+        "k=1, refiner diffrend-best (default)": ("pipeline-k1-best-refiner", dict(rounds=1, refiner=RefinerConfig())),
     }
     lines = [f"(c2) pipeline settings on the held-out phantoms ({max_pairs} pairs, 1 worker): all pairs",
              f"      {'setting':<32}{'trans mm':>9}{'rot rad':>9}{'in lumen':>9}{'acc2':>7}{'ms/pair':>9}"]

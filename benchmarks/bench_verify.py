@@ -11,6 +11,7 @@ over the levels are used.
 (ranking) How often the verifier ranks the true pose above the best wrong candidate (a pose > 1 mm or
     > 0.05 rad from the truth: T_init, every pose the refiner visited from T_init's starts and from the
     hypotheses), with the true and the estimated depth, for each candidate verifier term.
+(loop) The closed loop `bronchopt` with k = 1, 2, 3 rounds (verifier-gated), estimated depth.
 (basin) The basin study: share of pairs within 1 mm & 0.05 rad per level, mean errors and the share
     made worse than T_init, with the true and the estimated depth, for each hypothesis family.
 Results go to benchmarks/results/verify.txt (one block per part, appended).
@@ -74,31 +75,53 @@ def families() -> dict[str, HypothesisConfig | None]:
     }
 
 
+def _row(ds, pairs, method, oracle: bool) -> tuple[list, float, dict]:
+    rows, stages, t0 = [], {}, time.perf_counter()
+    for pair in pairs:
+        case = ds.cases[pair.case]
+        T_gt = case.poses[pair.frame_id]
+        res = method.register(_frame(case, pair, oracle), case.anatomy(), pair.T_init, case.camera)
+        t, r = _errors(res.pose, T_gt)
+        t0_, r0_ = _errors(pair.T_init, T_gt)
+        rows.append((pair.level, t, r, _precise(t, r), (t > t0_ + 1.0) or (r > r0_ + 0.05)))
+        for k, v in res.timings.items():
+            if k != "setup_s":
+                stages.setdefault(k, []).append(v)
+    return rows, 1e3 * (time.perf_counter() - t0) / len(pairs), stages
+
+
+def _cells(rows) -> str:
+    cells = []
+    for level in LEVELS + ("all",):
+        sel = [x for x in rows if level == "all" or x[0] == level]
+        cells.append(f"{level} {100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
+                     f"{np.mean([x[2] for x in sel]):.3f} w{100 * np.mean([x[4] for x in sel]):.0f}%")
+    return " | ".join(cells)
+
+
 def basin(ds, pairs, refiner: RefinerConfig, lines: list[str], which: list[str] | None = None) -> None:
-    lines.append("(basin) share within 1 mm & 0.05 rad per level / mean trans mm, rot rad / worse than T_init; "
-                 f"refiner keep_starts={refiner.keep_starts}")
+    lines.append("(basin) share within 1 mm & 0.05 rad per level, mean trans mm/rot rad, w = share worse than "
+                 f"T_init (by > 1 mm or > 0.05 rad); refiner keep_starts={refiner.keep_starts}")
     for name, hyp in families().items():
         if which and not any(w in name for w in which):
             continue
         for depth in ("oracle", "estimate"):
-            method = DiffRendMethod(refiner, depth=depth, hypotheses=hyp)
-            rows, t0 = [], time.perf_counter()
-            for pair in pairs:
-                case = ds.cases[pair.case]
-                T_gt = case.poses[pair.frame_id]
-                res = method.register(_frame(case, pair, depth == "oracle"), case.anatomy(), pair.T_init, case.camera)
-                t, r = _errors(res.pose, T_gt)
-                t0_, r0_ = _errors(pair.T_init, T_gt)
-                worse = (t > t0_ + 1.0) or (r > r0_ + 0.05)
-                rows.append((pair.level, t, r, _precise(t, r), worse))
-            ms = 1e3 * (time.perf_counter() - t0) / len(pairs)
-            cells = []
-            for level in LEVELS + ("all",):
-                sel = [x for x in rows if level == "all" or x[0] == level]
-                cells.append(f"{level} {100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
-                             f"{np.mean([x[2] for x in sel]):.3f} w{100 * np.mean([x[4] for x in sel]):.0f}%")
-            lines.append(f"  {name:48s} {depth:8s} " + " | ".join(cells) + f" | {ms:.0f} ms/pair")
+            rows, ms, _ = _row(ds, pairs, DiffRendMethod(refiner, depth=depth, hypotheses=hyp), depth == "oracle")
+            lines.append(f"  {name:48s} {depth:8s} {_cells(rows)} | {ms:.0f} ms/pair")
             print(lines[-1], flush=True)
+
+
+def loop(ds, pairs, hyp: HypothesisConfig | None, lines: list[str], rounds=(1, 2, 3)) -> None:
+    from bronchopt.register.pipeline import shipped_pipeline
+
+    lines.append(f"(loop) bronchopt with k rounds (estimated depth; hypotheses {'on' if hyp else 'off'}); "
+                 "columns as in (basin); stage medians ms")
+    for k in rounds:
+        method = shipped_pipeline("tuned", "poseopt", True, rounds=k, hypotheses=hyp)
+        rows, ms, stages = _row(ds, pairs, method, False)
+        st = ", ".join(f"{s[:-2]} {1e3 * np.median(v):.0f}" for s, v in stages.items())
+        lines.append(f"  k={k} {_cells(rows)} | {ms:.0f} ms/pair | {st}")
+        print(lines[-1], flush=True)
 
 
 def verifier_terms() -> dict[str, VerifierConfig]:
@@ -145,6 +168,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=60)
     parser.add_argument("--part", default="ranking,basin")
     parser.add_argument("--keep-starts", type=int, default=None)
+    parser.add_argument("--loop-hypotheses", action="store_true", help="(loop) with the hypotheses")
     parser.add_argument("--families", default="", help="comma-separated substrings of the family names")
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "verify.txt")
     args = parser.parse_args()
@@ -158,6 +182,8 @@ def main() -> None:
         ranking(ds, pairs, refiner, lines)
     if "basin" in parts:
         basin(ds, pairs, refiner, lines, [f for f in args.families.split(",") if f])
+    if "loop" in parts:
+        loop(ds, pairs, HypothesisConfig() if args.loop_hypotheses else None, lines)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     with open(args.output, "a") as f:
         f.write("\n".join(lines) + "\n\n")

@@ -1,0 +1,98 @@
+"""The verifier: the true pose ranks first with the true depth, decisions keep the incumbent unless a
+candidate beats it, frames with no evidence are recognised, and the DiffRend methods follow it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bronchopt.geometry.se3 import se3_exp
+from bronchopt.register.base import Frame
+from bronchopt.register.diffrend import DiffRendMethod
+from bronchopt.register.refiner import Refiner, RefinerConfig
+from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
+from tests.register.conftest import centerline_poses, true_depth
+
+FAST = RefinerConfig(start_angles_rad=(), keep_starts=0, sizes=(24, 48), steps=(3, 2))
+
+
+@pytest.fixture(scope="module")
+def verifier(small_case, renderer):
+    return Verifier(Refiner(renderer, small_case.sdf).scene)
+
+
+def _perturbed(T: np.ndarray, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xi = np.concatenate([rng.uniform(-2.0, 2.0, (n, 3)), rng.uniform(-0.2, 0.2, (n, 3))], axis=1)
+    return T[None] @ se3_exp(torch.tensor(xi)).numpy()
+
+
+def test_the_true_pose_ranks_first_among_perturbed_candidates_with_the_true_depth(small_case, renderer, camera,
+                                                                                  verifier):
+    for k, T_gt in enumerate(centerline_poses(small_case, n=3, seed=31)):
+        d = true_depth(renderer, T_gt, camera)
+        wrong = _perturbed(T_gt, 24, seed=k)
+        scores = verifier.score(np.concatenate([T_gt[None], wrong]), Evidence(d, wrong[0]), camera)
+        assert scores.shape == (25,) and np.isfinite(scores).all()
+        assert int(np.argmin(scores)) == 0
+        # one batch equals one-by-one
+        np.testing.assert_allclose(verifier.score(wrong[3], Evidence(d, wrong[0]), camera), scores[4:5], rtol=1e-6)
+
+
+def test_decide_keeps_the_incumbent_unless_a_candidate_scores_lower(small_case, renderer, camera, verifier):
+    T_gt = centerline_poses(small_case, n=1, seed=32)[0]
+    d = true_depth(renderer, T_gt, camera)
+    wrong = _perturbed(T_gt, 4, seed=5)
+    # the incumbent is the truth: every candidate scores worse, it stays, with no confidence
+    stay = verifier.decide(np.concatenate([T_gt[None], wrong]), Evidence(d, T_gt), camera)
+    assert stay.index == 0 and stay.confidence == 0.0
+    np.testing.assert_array_equal(stay.pose, T_gt)
+    # the incumbent is wrong and the truth is a candidate: it wins, with confidence
+    move = verifier.decide(np.concatenate([wrong[:1], T_gt[None], wrong[1:]]), Evidence(d, wrong[0]), camera)
+    assert move.index == 1 and 0.0 < move.confidence <= 1.0
+    # a min_gain above the improvement keeps the incumbent
+    strict = Verifier(verifier.scene, config=VerifierConfig(min_gain=10.0))
+    assert strict.decide(np.stack([wrong[0], T_gt]), Evidence(d, wrong[0]), camera).index == 0
+
+
+def test_frames_without_evidence_are_recognised(verifier):
+    d = np.ones((20, 20))
+    rng = np.random.default_rng(0)
+    textured = rng.integers(40, 200, (20, 20, 3), dtype=np.uint8)
+    assert verifier.has_evidence(Evidence(d, np.eye(4), textured))
+    assert verifier.has_evidence(Evidence(d, np.eye(4)))  # no image: the depth decides
+    for value in (0, 128, 255):
+        assert not verifier.has_evidence(Evidence(d, np.eye(4), np.full((20, 20, 3), value, np.uint8)))
+    assert not verifier.has_evidence(Evidence(np.zeros((20, 20)), np.eye(4), textured))
+    with pytest.raises(ValueError):
+        VerifierConfig(noise=0.0)
+
+
+@pytest.mark.parametrize("value", [0, 128, 255])
+def test_a_blank_frame_returns_T_init_from_the_diffrend_methods(small_case, value):
+    T = centerline_poses(small_case, n=1, seed=33)[0]
+    frame = Frame("phantom3", 0, np.full((40, 40, 3), value, np.uint8))
+    method = DiffRendMethod(FAST, estimator=lambda rgb: torch.ones(rgb.shape[0], *rgb.shape[2:]))
+    from bronchopt.geometry.camera import DEFAULT_CAMERA
+
+    res = method.register(frame, small_case, T, DEFAULT_CAMERA.resized(40, 40))
+    np.testing.assert_array_equal(res.pose, T)
+    assert res.confidence == 0.0 and len(res.trajectory) == 1
+
+
+def test_diffrend_with_the_true_depth_is_judged_by_the_verifier(small_case, renderer, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=34)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T0 = _perturbed(T_gt, 1, seed=9)[0]
+    method = DiffRendMethod(FAST, depth="oracle")
+    res = method.register(Frame("phantom3", 0, np.zeros((camera.height, camera.width, 3), np.uint8) + 1,
+                                true_depth=d), small_case, T0, camera)
+    # a near-black frame carries no evidence even with the true depth: T_init unchanged
+    np.testing.assert_array_equal(res.pose, T0)
+    rgb = np.random.default_rng(1).integers(30, 220, (camera.height, camera.width, 3), dtype=np.uint8)
+    res = method.register(Frame("phantom3", 0, rgb, true_depth=d), small_case, T0, camera)
+    parts, _ = method.parts_for(small_case)
+    s = parts.verifier.score(np.stack([T0, res.pose]), Evidence(d, T0), camera)
+    assert s[1] < s[0] and res.confidence > 0.5
+    assert {"config", "weights"} == set(method.describe()) and method.describe()["weights"] == []
