@@ -12,6 +12,8 @@ over the levels are used.
     > 0.05 rad from the truth: T_init, every pose the refiner visited from T_init's starts and from the
     hypotheses), with the true and the estimated depth, for each candidate verifier term.
 (loop) The closed loop `bronchopt` with k = 1, 2, 3 rounds (verifier-gated), estimated depth.
+(atm) Per-level tables from `bronchopt evaluate` results on ATM_001 (evaluation only).
+(blank) Blank frames and latency per stage of diffrend-best and bronchopt (given dataset).
 (basin) The basin study: share of pairs within 1 mm & 0.05 rad per level, mean errors and the share
     made worse than T_init, with the true and the estimated depth, for each hypothesis family.
 Results go to benchmarks/results/verify.txt (one block per part, appended).
@@ -63,31 +65,45 @@ def _frame(case, pair, true: bool) -> Frame:
                  true_depth=case.depth(pair.frame_id) if true else None)
 
 
-def families() -> dict[str, HypothesisConfig | None]:
-    base = HypothesisConfig()
+def families() -> dict[str, tuple[HypothesisConfig | None, VerifierConfig, dict]]:
+    """label -> (hypotheses, verifier, refiner overrides)."""
+    base, v = HypothesisConfig(), VerifierConfig()
     return {
-        "rotations about T_init's centre only (before)": None,
-        "+ centres, tangent axis": base.__class__(axes=("tangent",)),
-        "+ centres, T_init's axis": base.__class__(axes=("init",)),
-        "+ centres, both axes (default)": base,
-        "+ centres, both axes, 1 roll": base.__class__(rolls_rad=(0.0,)),
-        "+ centres, both axes, radius 5 mm": base.__class__(radius_mm=5.0),
+        "rotations about T_init's centre only (before)": (None, v, {}),
+        "+ centres, tangent axis": (HypothesisConfig(axes=("tangent",)), v, {}),
+        "+ centres, T_init's axis": (HypothesisConfig(axes=("init",)), v, {}),
+        "+ centres, both axes (default)": (base, v, {}),
+        "+ centres, both axes, 1 roll": (HypothesisConfig(rolls_rad=(0.0,)), v, {}),
+        "+ centres, both axes, radius 5 mm": (HypothesisConfig(radius_mm=5.0), v, {}),
+        "+ centres, both axes, 3 chains past 24 px": (base, v, dict(keep_starts=3)),
+        "+ centres, both axes, verifier + shading 1.0": (base, VerifierConfig(shading=1.0), {}),
+        "+ centres, both axes, verifier + shading 0.3": (base, VerifierConfig(shading=0.3), {}),
     }
 
 
-def _row(ds, pairs, method, oracle: bool) -> tuple[list, float, dict]:
-    rows, stages, t0 = [], {}, time.perf_counter()
+def _row(ds, pairs, method, oracle: bool, gains: list | None = None) -> tuple[list, float, dict]:
+    """Per pair (level, trans, rot, precise, worse than T_init); with `gains`, also appends per pair
+    (score gain of the result over T_init, precise, worse) for the min_gain sweep (not timed)."""
+    rows, stages, wall = [], {}, 0.0
     for pair in pairs:
         case = ds.cases[pair.case]
         T_gt = case.poses[pair.frame_id]
-        res = method.register(_frame(case, pair, oracle), case.anatomy(), pair.T_init, case.camera)
+        frame = _frame(case, pair, oracle)
+        t0 = time.perf_counter()
+        res = method.register(frame, case.anatomy(), pair.T_init, case.camera)
+        wall += time.perf_counter() - t0
         t, r = _errors(res.pose, T_gt)
         t0_, r0_ = _errors(pair.T_init, T_gt)
         rows.append((pair.level, t, r, _precise(t, r), (t > t0_ + 1.0) or (r > r0_ + 0.05)))
+        if gains is not None:
+            parts, _ = method.parts_for(case.anatomy())
+            ev = Evidence(method.depth(frame, case.camera), np.asarray(pair.T_init), frame.rgb)
+            sc = parts.verifier.score(np.stack([pair.T_init, res.pose]), ev, case.camera)
+            gains.append((float(sc[0] - sc[1]), rows[-1][3], rows[-1][4], _precise(t0_, r0_)))
         for k, v in res.timings.items():
             if k != "setup_s":
                 stages.setdefault(k, []).append(v)
-    return rows, 1e3 * (time.perf_counter() - t0) / len(pairs), stages
+    return rows, 1e3 * wall / len(pairs), stages
 
 
 def _cells(rows) -> str:
@@ -99,16 +115,29 @@ def _cells(rows) -> str:
     return " | ".join(cells)
 
 
-def basin(ds, pairs, refiner: RefinerConfig, lines: list[str], which: list[str] | None = None) -> None:
+def basin(ds, pairs, refiner: RefinerConfig, lines: list[str], which: list[str] | None = None,
+          depths=("oracle", "estimate")) -> None:
     lines.append("(basin) share within 1 mm & 0.05 rad per level, mean trans mm/rot rad, w = share worse than "
                  f"T_init (by > 1 mm or > 0.05 rad); refiner keep_starts={refiner.keep_starts}")
-    for name, hyp in families().items():
+    for name, (hyp, vcfg, over) in families().items():
         if which and not any(w in name for w in which):
             continue
-        for depth in ("oracle", "estimate"):
-            rows, ms, _ = _row(ds, pairs, DiffRendMethod(refiner, depth=depth, hypotheses=hyp), depth == "oracle")
+        for depth in depths:
+            gains = [] if depth == "estimate" else None
+            method = DiffRendMethod(refiner.with_(**over), depth=depth, hypotheses=hyp, verifier=vcfg)
+            rows, ms, _ = _row(ds, pairs, method, depth == "oracle", gains)
             lines.append(f"  {name:48s} {depth:8s} {_cells(rows)} | {ms:.0f} ms/pair")
             print(lines[-1], flush=True)
+            if gains:
+                g = np.array(gains, dtype=float)
+                sweep = []
+                for m in (0.0, 0.002, 0.005, 0.01, 0.02):
+                    move = g[:, 0] > m  # below min_gain the method keeps T_init
+                    precise = np.where(move, g[:, 1], g[:, 3]).mean()
+                    worse = np.where(move, g[:, 2], 0.0).mean()
+                    sweep.append(f"min_gain {m}: precise {100 * precise:.0f}% worse {100 * worse:.0f}%")
+                lines.append("      " + "; ".join(sweep))
+                print(lines[-1], flush=True)
 
 
 def loop(ds, pairs, hyp: HypothesisConfig | None, lines: list[str], rounds=(1, 2, 3)) -> None:
@@ -162,26 +191,94 @@ def ranking(ds, pairs, refiner: RefinerConfig, lines: list[str]) -> None:
             print(lines[-1], flush=True)
 
 
+def atm_tables(results: Path, methods: list[str], lines: list[str]) -> None:
+    """Per level from `bronchopt evaluate` results folders `results/<method>` (pairs.csv; the init
+    run's errors are the initial ones): mean errors, in-lumen, worse than initial, precise."""
+    import csv
+
+    def read(m):
+        with open(results / m / "pairs.csv") as f:
+            return {(r["case"], r["pair_id"]): r for r in csv.DictReader(f)}
+
+    init = read("init")
+    lines.append(f"(atm) ATM_001 per level: mean trans mm / rot rad, in-lumen %, worse than initial % "
+                 f"(> 1 mm or > 0.05 rad more), within 1 mm & 0.05 rad %; {len(init)} pairs")
+    for m in methods:
+        rows = read(m)
+        out = []
+        for level in LEVELS + ("all",):
+            sel = [k for k, r in rows.items() if level == "all" or r["level"] == level]
+            t = np.array([float(rows[k]["trans_err_mm"]) for k in sel])
+            r = np.array([float(rows[k]["rot_err_rad"]) for k in sel])
+            t0 = np.array([float(init[k]["trans_err_mm"]) for k in sel])
+            r0 = np.array([float(init[k]["rot_err_rad"]) for k in sel])
+            lumen = np.mean([rows[k]["in_lumen"] in ("1", "True", "true") for k in sel])
+            worse = np.mean((t > t0 + 1.0) | (r > r0 + 0.05))
+            precise = np.mean((t <= 1.0) & (r <= 0.05))
+            out.append(f"{level} {t.mean():.2f}/{r.mean():.3f} L{100 * lumen:.1f} w{100 * worse:.1f} p{100 * precise:.0f}")
+        lines.append(f"  {m:16s} " + " | ".join(out))
+        print(lines[-1], flush=True)
+
+
+def blank_and_latency(ds, pairs, methods: list[str], lines: list[str]) -> None:
+    """Blank (uniform grey) frames: share returned within 0.05 mm & 0.05 rad of T_init; latency per
+    frame (median, per-case setup excluded) with each stage's median."""
+    from bronchopt.register.base import make_method
+
+    for name in methods:
+        method = make_method(name)
+        kept, walls, stages = [], [], {}
+        for i, pair in enumerate(pairs):
+            case = ds.cases[pair.case]
+            rgb = case.image(pair.frame_id)
+            blank = Frame(case=case.name, frame_id=pair.frame_id, rgb=np.full_like(rgb, 128))
+            res = method.register(blank, case.anatomy(), pair.T_init, case.camera)
+            dt, dr = _errors(res.pose, pair.T_init)
+            kept.append(dt <= 0.05 and dr <= 0.05)
+            t0 = time.perf_counter()
+            res = method.register(Frame(case.name, pair.frame_id, rgb), case.anatomy(), pair.T_init, case.camera)
+            wall = time.perf_counter() - t0 - res.timings.get("setup_s", 0.0)
+            if i == 0:
+                continue
+            walls.append(wall)
+            for k, v in res.timings.items():
+                if k != "setup_s":
+                    stages.setdefault(k, []).append(v)
+        med = float(np.median(walls))
+        st = ", ".join(f"{k[:-2]} {1e3 * np.median(v):.0f} ms ({100 * np.median(v) / med:.0f} %)"
+                       for k, v in stages.items())
+        lines.append(f"  {name:16s} blank frames kept at T_init: {100 * np.mean(kept):.0f} % of {len(kept)}; "
+                     f"latency {1e3 * med:.0f} ms/frame (1 thread): {st}")
+        print(lines[-1], flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--phantom-bench", type=Path, required=True)
+    parser.add_argument("--phantom-bench", type=Path, required=True, help="dataset (the ATM one for 'blank')")
     parser.add_argument("--pairs", type=int, default=60)
     parser.add_argument("--part", default="ranking,basin")
     parser.add_argument("--keep-starts", type=int, default=None)
+    parser.add_argument("--atm-results", type=Path, default=REPO / "out" / "atm" / "res")
+    parser.add_argument("--atm-methods", default="init,offsetnet,diffrend-best,diffrend-oracle,bronchopt")
+    parser.add_argument("--depths", default="oracle,estimate", help="(basin) which depths")
     parser.add_argument("--loop-hypotheses", action="store_true", help="(loop) with the hypotheses")
     parser.add_argument("--families", default="", help="comma-separated substrings of the family names")
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "verify.txt")
     args = parser.parse_args()
     torch.set_num_threads(1)
     ds = load_dataset(args.phantom_bench)
-    pairs = _pairs(ds, args.pairs)
+    pairs = _pairs(ds, args.pairs) if set(args.part.split(",")) & {"ranking", "basin", "loop"} else []
     refiner = RefinerConfig() if args.keep_starts is None else RefinerConfig(keep_starts=args.keep_starts)
     lines = machine_lines() + [f"phantom pairs: {len(pairs)} of {args.phantom_bench}"]
     parts = args.part.split(",")
     if "ranking" in parts:
         ranking(ds, pairs, refiner, lines)
     if "basin" in parts:
-        basin(ds, pairs, refiner, lines, [f for f in args.families.split(",") if f])
+        basin(ds, pairs, refiner, lines, [f for f in args.families.split(",") if f], args.depths.split(","))
+    if "atm" in parts:
+        atm_tables(args.atm_results, args.atm_methods.split(","), lines)
+    if "blank" in parts:
+        blank_and_latency(ds, spread_evenly(ds.pairs(), args.pairs), ["diffrend-best", "bronchopt"], lines)
     if "loop" in parts:
         loop(ds, pairs, HypothesisConfig() if args.loop_hypotheses else None, lines)
     args.output.parent.mkdir(parents=True, exist_ok=True)

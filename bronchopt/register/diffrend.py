@@ -114,6 +114,14 @@ class CaseParts:
         kept = self.hypotheses.select(C, scores)
         return kept if len(kept) else None
 
+    def candidates(self, pose: np.ndarray, trajectory: np.ndarray, limit: int = 64) -> np.ndarray:
+        """The refiner's candidates for the verifier `(N, 4, 4)`: its result, and when the verifier
+        weighs more than the refiner's loss, also (up to `limit`, evenly) every pose it visited."""
+        if self.verifier.same_as_refiner:
+            return pose[None]
+        step = max(1, len(trajectory) // limit)
+        return np.concatenate([pose[None], trajectory[1::step]])
+
     def refine(self, evidence: Evidence, camera: Camera, T_start: np.ndarray | None = None,
                hypotheses: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         """The refiner from `T_start (4, 4)` (default `evidence.T_init`) and, if `hypotheses`, the
@@ -181,7 +189,7 @@ class DiffRendMethod:
         with timer("refine_s"):
             pose, trajectory, refine_timings = parts.refine(evidence, camera)
         with timer("verify_s"):
-            decision = parts.verifier.decide(np.stack([T_init, pose]), evidence, camera)
+            decision = parts.verifier.decide(np.stack([T_init, *parts.candidates(pose, trajectory)]), evidence, camera)
         if decision.index == 0 and not np.array_equal(trajectory[-1], T_init):
             trajectory = np.concatenate([trajectory, T_init[None]])
         return RegistrationResult(pose=decision.pose, trajectory=trajectory, timings={**timer.seconds, **refine_timings},

@@ -178,7 +178,7 @@ class BronchOptPipeline:
                 with timer("refine_s"):
                     start = steps[-1] if steps else T
                     R, visited, _ = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
-                candidates.append(R)
+                candidates += list(parts.candidates(R, visited))
                 trajectory += list(visited[1:])
             with timer("verify_s"):
                 T = parts.verifier.decide(np.stack(candidates), evidence, camera).pose

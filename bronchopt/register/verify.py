@@ -109,6 +109,7 @@ class Verifier:
         self.scene = scene
         self.config = config
         self.size = refiner.sizes[-1] if config.size is None else config.size
+        self._refiner_size = refiner.sizes[-1]
         self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
                                                prior_levels="all", max_rotation_rad=float("inf"),
                                                max_translation_mm=float("inf"))
@@ -126,6 +127,13 @@ class Verifier:
         if self.config.shading > 0 and evidence.rgb is not None:
             cost = cost + self.config.shading * self._shading(T, evidence.rgb, level.camera)
         return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
+
+    @property
+    def same_as_refiner(self) -> bool:
+        """True when the score is the refiner's own finest-level loss (no extra term, same size), so
+        that the refiner's choice among the poses it visited is already the verifier's."""
+        cfg = self.config
+        return cfg.shading == 0 and cfg.prior_rot == 0 and cfg.prior_trans == 0 and self.size == self._refiner_size
 
     def has_evidence(self, evidence: Evidence) -> bool:
         """False for a blank (uniform), black or saturated frame, or a depth with no known pixel."""
