@@ -70,14 +70,14 @@ def families() -> dict[str, tuple[HypothesisConfig | None, VerifierConfig, dict]
     base, v = HypothesisConfig(), VerifierConfig()
     return {
         "rotations about T_init's centre only (before)": (None, v, {}),
-        "+ centres, tangent axis": (HypothesisConfig(axes=("tangent",)), v, {}),
+        "+ centres, tangent axis (default)": (base, v, {}),
         "+ centres, T_init's axis": (HypothesisConfig(axes=("init",)), v, {}),
-        "+ centres, both axes (default)": (base, v, {}),
-        "+ centres, both axes, 1 roll": (HypothesisConfig(rolls_rad=(0.0,)), v, {}),
-        "+ centres, both axes, radius 5 mm": (HypothesisConfig(radius_mm=5.0), v, {}),
-        "+ centres, both axes, 3 chains past 24 px": (base, v, dict(keep_starts=3)),
-        "+ centres, both axes, verifier + shading 1.0": (base, VerifierConfig(shading=1.0), {}),
-        "+ centres, both axes, verifier + shading 0.3": (base, VerifierConfig(shading=0.3), {}),
+        "+ centres, both axes": (HypothesisConfig(axes=("tangent", "init")), v, {}),
+        "+ centres, tangent, 1 roll": (HypothesisConfig(rolls_rad=(0.0,)), v, {}),
+        "+ centres, tangent, radius 5 mm": (HypothesisConfig(radius_mm=5.0), v, {}),
+        "+ centres, tangent, 3 chains past 24 px": (base, v, dict(keep_starts=3)),
+        "+ centres, tangent, verifier + shading 1.0": (base, VerifierConfig(shading=1.0), {}),
+        "+ centres, tangent, verifier + shading 0.3": (base, VerifierConfig(shading=0.3), {}),
     }
 
 

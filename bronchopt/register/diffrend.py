@@ -3,7 +3,8 @@
     diffrend         depth estimated from the RGB frame, the paper's refiner (Adam on 1 - MS-SSIM,
                      3 repeats x 3 steps; `RefinerConfig.paper()`)
     diffrend-best    depth estimated from the RGB frame, the default (benchmark-chosen) refiner:
-                     multi-start coarse-to-fine Levenberg-Marquardt (`RefinerConfig()`)
+                     multi-start coarse-to-fine Levenberg-Marquardt (`RefinerConfig()`), with the
+                     anatomy-aware hypotheses near T_init among its starts (`HypothesisConfig()`)
     diffrend-oracle  the true depth at the true pose instead of the estimate, with the settings of
                      diffrend-best: the upper bound that separates the refiner's own error from the
                      depth estimator's (an oracle: `needs_true_depth = True`)
@@ -198,8 +199,8 @@ class DiffRendMethod:
 
 VARIANTS: dict[str, dict] = {
     "diffrend": dict(config=RefinerConfig.paper(), depth="estimate"),
-    "diffrend-best": dict(config=RefinerConfig(), depth="estimate"),
-    "diffrend-oracle": dict(config=RefinerConfig(), depth="oracle"),
+    "diffrend-best": dict(config=RefinerConfig(), depth="estimate", hypotheses=HypothesisConfig()),
+    "diffrend-oracle": dict(config=RefinerConfig(), depth="oracle", hypotheses=HypothesisConfig()),
 }
 """The DiffRend methods (see the module docstring): name -> `DiffRendMethod` arguments."""
 

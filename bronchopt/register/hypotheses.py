@@ -36,8 +36,10 @@ class HypothesisConfig:
     """centres within this distance (mm) of T_init's camera centre."""
     spacing_mm: float = 1.0
     """spacing (mm) of the centerline points used as centres."""
-    axes: tuple[str, ...] = ("tangent", "init")
-    """optical axes per centre: `tangent` (local distal centerline direction), `init` (T_init's)."""
+    axes: tuple[str, ...] = ("tangent",)
+    """optical axes per centre: `tangent` (local distal centerline direction), `init` (T_init's). On
+    the phantoms `init` alone was worse than no hypotheses, and with both the kept ones were always
+    tangent ones (the same results at a higher cost), so the default is the tangent alone."""
     rolls_rad: tuple[float, ...] = (-0.6, -0.3, 0.0, 0.3, 0.6)
     """roll offsets (rad) about the optical axis from T_init's roll."""
     max_candidates: int = 480

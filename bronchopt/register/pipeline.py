@@ -91,7 +91,7 @@ class PipelineConfig:
     refine: bool = True
     refiner: RefinerConfig = field(default_factory=RefinerConfig)
     depth: Literal["estimate", "oracle"] = "estimate"
-    hypotheses: HypothesisConfig | None = None
+    hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
 
     def __post_init__(self) -> None:
@@ -101,7 +101,7 @@ class PipelineConfig:
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
-        base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1))
+        base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None)
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
