@@ -9,11 +9,16 @@
                      diffrend-best: the upper bound that separates the refiner's own error from the
                      depth estimator's (an oracle: `needs_true_depth = True`)
 
-Each instance keeps per-case state (the Embree scene with its `DepthRenderer`, the SDF tensors) keyed
-by the case folder, and loads the depth estimator (`bronchopt.models.depth_net.load_depth_estimator`)
-on its first frame. `RegistrationResult.timings` holds seconds per stage: `setup_s` (building the
-case's state, first frame of a case only), `depth_s` (estimating the depth), `cast_s`, `optimise_s`,
-`select_s` (the refiner's, see `RefineResult`) and `refine_s` (the refiner in total).
+Every result is chosen by the verifier (`register/verify.py`) between `T_init` and the refiner's
+result, so it never scores worse than `T_init`; a frame with no evidence (blank, black, saturated)
+returns `T_init` with confidence 0.
+
+Each instance keeps per-case state (`CaseParts`: the Embree scene, the refiner, the verifier, the
+hypotheses) keyed by the case folder, and loads the depth estimator (`DepthSource`) on its first
+frame. `RegistrationResult.timings` holds seconds per stage: `setup_s` (building the case's state,
+first frame of a case only), `depth_s` (estimating the depth), `hypotheses_s`, `cast_s`,
+`optimise_s`, `select_s` (the refiner's, see `RefineResult`), `refine_s` (hypotheses and refiner in
+total) and `verify_s` (the verifier's decision).
 """
 
 from __future__ import annotations

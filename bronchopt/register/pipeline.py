@@ -33,15 +33,16 @@ an official checkpoint on disk, load it (`models.encoder.load_dinov3`), save it 
 (`save_encoder`) and train a head on it with `bronchopt train pose --encoder FILE` for the paper's row.
 
 Each pose head is trained for its own encoder; the shipped weights are in `bronchopt/weights/`
-(`bronchopt train all`). Defaults, chosen on held-out procedural phantoms (`benchmarks/bench_pipeline.py`
-(c2)): one outer round (k = 1) and the `diffrend-best` refiner. With the shipped CPU-trained heads,
-more rounds made the translation worse (k = 1, 2, 3 with a 3-step refiner: 2.28, 4.36, 6.47 mm on
-60 phantom pairs): re-rendered at an already refined pose, the head keeps stepping instead of
-standing still. The paper's loop (k = i = j = 3) is `PipelineConfig.paper()`.
+(`bronchopt train all`). Defaults, chosen on held-out "deep" procedural phantoms
+(`benchmarks/bench_verify.py` (loop)): one round (k = 1), the `diffrend-best` refiner with the
+anatomy-aware hypotheses in the first round. Before the verifier gated each round, more rounds made
+the translation worse (k = 1, 2, 3: 2.28, 4.36, 6.47 mm); with it they cannot walk away but no longer
+pay either (0.57, 0.61, 0.61 mm). The paper's loop (k = i = j = 3) is `PipelineConfig.paper()`.
 
 `RegistrationResult.timings` (seconds): `setup_s` (per-case state, first frame of a case),
 `encode_frame_s`, `depth_s` (the estimate), `render_s` (depth at each round's pose), `encode_depth_s`,
-`pose_s` (the head's steps and warps), `refine_s` (the refiner in all rounds).
+`pose_s` (the head's steps and warps), `refine_s` (the refiner and the hypotheses in all rounds),
+`verify_s` (the verifier's decisions). A blank frame returns `T_init` with confidence 0.
 """
 
 from __future__ import annotations
