@@ -11,6 +11,10 @@ from bronchopt.register.base import Frame, RegistrationResult
 
 
 class InitMethod:
+    def describe(self) -> dict:
+        """Provenance: no settings, no weights."""
+        return {"config": {}, "weights": []}
+
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
         pose = np.array(T_init, dtype=np.float64)
         return RegistrationResult(pose=pose, trajectory=pose[None], timings={})

@@ -48,8 +48,18 @@ class OffsetNetMethod:
 
     def __init__(self, net: OffsetNet | None = None, size: int | None = None) -> None:
         self._net = None if net is None else net.eval()
+        self._shipped = net is None
         self._size = size
         self._scenes: dict[str, tuple[Raycaster, Shader | None]] = {}
+
+    def describe(self) -> dict:
+        """Provenance: the network's size and view, and its weight file (the shipped one unless given)."""
+        from bronchopt.models.offsetnet import SHIPPED_OFFSETNET
+
+        config = {"size": self._size}
+        if self._net is not None:
+            config["view"] = self._net.config.view
+        return {"config": config, "weights": [str(SHIPPED_OFFSETNET)] if self._shipped else []}
 
     def _setup(self, case: Case) -> tuple[OffsetNet, int, Raycaster, Shader | None, float]:
         t0 = time.perf_counter()

@@ -96,3 +96,16 @@ def test_diffrend_with_the_true_depth_is_judged_by_the_verifier(small_case, rend
     s = parts.verifier.score(np.stack([T0, res.pose]), Evidence(d, T0), camera)
     assert s[1] < s[0] and res.confidence > 0.5
     assert {"config", "weights"} == set(method.describe()) and method.describe()["weights"] == []
+
+
+def test_every_builtin_method_describes_itself():
+    import json
+
+    from bronchopt.register.base import available_methods, make_method
+
+    for name in available_methods():
+        d = make_method(name).describe()
+        assert set(d) == {"config", "weights"}
+        json.dumps(d)  # JSON-serialisable provenance
+        assert all(isinstance(w, str) for w in d["weights"])
+    assert make_method("bronchopt").describe()["weights"][0].endswith("encoder.pt")
