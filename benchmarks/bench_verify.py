@@ -76,6 +76,9 @@ def families() -> dict[str, tuple[HypothesisConfig | None, VerifierConfig, dict]
         "+ centres, tangent, 1 roll": (HypothesisConfig(rolls_rad=(0.0,)), v, {}),
         "+ centres, tangent, radius 5 mm": (HypothesisConfig(radius_mm=5.0), v, {}),
         "+ centres, tangent, 3 chains past 24 px": (base, v, dict(keep_starts=3)),
+        "+ centres, tangent, 7 rolls": (HypothesisConfig(rolls_rad=(-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6)), v, {}),
+        "+ centres, tangent, 7 rolls, 3 chains": (HypothesisConfig(rolls_rad=(-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6)),
+                                                  v, dict(keep_starts=3)),
         "+ centres, tangent, verifier + shading 1.0": (base, VerifierConfig(shading=1.0), {}),
         "+ centres, tangent, verifier + shading 0.3": (base, VerifierConfig(shading=0.3), {}),
     }
