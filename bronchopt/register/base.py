@@ -96,6 +96,7 @@ _PIPELINE = ("bronchopt", "bronchopt-no-diffrend", "bronchopt-mlp-diffrend", "br
 _BUILTIN: dict[str, str] = {
     "init": "bronchopt.register.init:InitMethod",
     "offsetnet": "bronchopt.register.offsetnet:offsetnet",
+    "track-refiner": "bronchopt.register.tracking:track_refiner",
     **dict.fromkeys(_DIFFREND, "bronchopt.register.diffrend:variant"),
     **dict.fromkeys(_PIPELINE, "bronchopt.register.pipeline:variant"),
 }

@@ -39,7 +39,7 @@ import torch
 from bronchopt.errors import InputError
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.geometry.se3 import compose, inverse, se3_exp, se3_log
-from bronchopt.register.base import Frame, Method, check_result, register_method
+from bronchopt.register.base import Frame, Method, check_result
 
 DEFAULT_METHOD = "track-refiner"
 
@@ -191,6 +191,4 @@ def track_refiner():
 
     return DiffRendMethod(RefinerConfig(start_angles_rad=(), sizes=(24, 64), steps=(4, 4)), depth="estimate")
 
-
-register_method(DEFAULT_METHOD, track_refiner)
 

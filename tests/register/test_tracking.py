@@ -107,3 +107,12 @@ def test_corrections_beyond_the_tracker_budget_are_refused(small_case, camera):
     E, recs = _run(small_case, camera, _Shift(shift=0.4), n=8, config=cfg)
     assert [r.accepted for r in recs[:3]] == [True, True, False] and recs[2].reason == "far from the tracker"
     assert all(np.linalg.norm(r.pose[:3, 3] - e[:3, 3]) <= 1.0 + 1e-9 for r, e in zip(recs, E))
+
+
+def test_track_refiner_is_a_builtin_method():
+    from bronchopt.register.base import available_methods, make_method
+    from bronchopt.register.diffrend import DiffRendMethod
+
+    assert "track-refiner" in available_methods()
+    m = make_method("track-refiner")
+    assert isinstance(m, DiffRendMethod) and m.config.start_angles_rad == ()
