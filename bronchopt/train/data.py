@@ -17,12 +17,23 @@ __all__ = ["load_datasets", "split_train_val", "data_summary", "dataset_jsons", 
 
 
 def load_datasets(dirs: Sequence[str | Path], what: str) -> list[BenchmarkDataset]:
-    """Load finished dataset folders; `what` names them in the error ("training dataset")."""
+    """Load finished dataset folders; `what` names them in the error ("training dataset").
+
+    Raises:
+        InputError: a folder that is missing or not a finished dataset, or one rendered from a case that
+            `dataset.json` records as real anatomy (`"phantom": false`): training uses procedural
+            phantoms only, so that real cases stay evaluation cases.
+    """
     out = []
     for d in dirs:
         if not Path(d).is_dir():
             raise InputError(f"{d}: no such {what} folder.")
-        out.append(load_dataset(d))
+        ds = load_dataset(d)
+        real = [c.get("name", "?") for c in ds.meta.get("cases", []) if isinstance(c, dict) and c.get("phantom") is False]
+        if real:
+            raise InputError(f"{d}: the {what} was rendered from real anatomy ({', '.join(real)}); bronchopt trains "
+                             "on procedural phantoms only, so that real cases stay for evaluation.")
+        out.append(ds)
     return out
 
 

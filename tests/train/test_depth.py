@@ -141,3 +141,23 @@ def test_shipped_net_sees_relief_on_an_unseen_phantom(tiny_depth_data):
     flat = [scale_invariant_log(np.ones((64, 64)), case.depth(i)) for i in ids]
     assert np.mean(si) < 0.5 * np.mean(flat)
     assert np.mean(ds_) > 0.8
+
+
+def test_training_refuses_a_dataset_of_real_anatomy(tmp_path, tiny_depth_data, capsys):
+    import json
+    import shutil
+
+    from bronchopt.cli import main
+
+    data = tmp_path / "real"
+    shutil.copytree(tiny_depth_data, data)
+    meta = json.loads((data / "dataset.json").read_text())
+    assert meta["cases"] and all(c["phantom"] is True for c in meta["cases"])
+    for c in meta["cases"]:
+        c["phantom"] = False
+    (data / "dataset.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(["train", "depth", "--data", str(data), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "real anatomy" in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "run").exists()
