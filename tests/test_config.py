@@ -81,3 +81,23 @@ def test_check_keys_is_the_key_check_alone():
     assert check_keys(Inner, {"mode": "q"}) == {"mode": "q"}  # no type check
     with pytest.raises(ConfigError, match="unknown Inner key"):
         check_keys(Inner, {"nope": 1})
+
+
+def test_registration_configs_round_trip_strictly():
+    """The configs of registration (nested: pipeline -> refiner, hypotheses, verifier) load back from
+    their JSON form through the one strict reader, and bad values give its one error type."""
+    import json
+    from dataclasses import asdict
+
+    from bronchopt.register.pipeline import PipelineConfig
+    from bronchopt.register.refiner import RefinerConfig
+    from bronchopt.register.tracking import TrackingConfig
+
+    for cfg in (PipelineConfig(), PipelineConfig.paper(), RefinerConfig(), RefinerConfig.paper(), TrackingConfig()):
+        assert from_dict(type(cfg), json.loads(json.dumps(asdict(cfg)))) == cfg
+    with pytest.raises(ConfigError, match="optimizer"):
+        RefinerConfig(optimizer="sgd")
+    with pytest.raises(ConfigError, match="smoothing"):
+        TrackingConfig(smoothing="kalman")
+    with pytest.raises(ConfigError):
+        from_dict(PipelineConfig, {**asdict(PipelineConfig()), "outer": 2})

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
+from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
 from bronchopt.images import sample_depth
@@ -136,10 +137,7 @@ class RefinerConfig:
     """hypotheses carried past the first level, best first (0: all)."""
 
     def __post_init__(self) -> None:
-        if self.optimizer not in ("lm", "adam"):
-            raise ValueError(f"optimizer must be 'lm' or 'adam', got {self.optimizer!r}")
-        if self.render_loss not in ("logdepth", "msssim"):
-            raise ValueError(f"render_loss must be 'logdepth' or 'msssim', got {self.render_loss!r}")
+        check_literals(self)
         if self.optimizer == "lm" and self.render_loss != "logdepth":
             raise ValueError("the lm optimizer needs render_loss='logdepth' (it works on residuals)")
         if not self.sizes or len(self.sizes) != len(self.steps):
@@ -148,8 +146,6 @@ class RefinerConfig:
             raise ValueError("sizes must be >= 8 px, steps >= 0 and repeats >= 1")
         if not (self.prior_rot >= 0 and self.prior_trans >= 0):
             raise ValueError("prior_rot and prior_trans must be >= 0")
-        if self.prior_levels not in ("all", "coarse"):
-            raise ValueError(f"prior_levels must be 'all' or 'coarse', got {self.prior_levels!r}")
 
     @classmethod
     def paper(cls, **overrides) -> "RefinerConfig":

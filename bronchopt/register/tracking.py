@@ -36,6 +36,7 @@ from typing import Callable, Literal
 import numpy as np
 import torch
 
+from bronchopt.config import check_literals
 from bronchopt.errors import InputError
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.geometry.se3 import compose, inverse, se3_exp, se3_log
@@ -78,8 +79,7 @@ class TrackingConfig:
     """0 = no smoothing, 1 = the prior only."""
 
     def __post_init__(self) -> None:
-        if self.smoothing not in ("none", "blend"):
-            raise ValueError(f"smoothing must be 'none' or 'blend', got {self.smoothing!r}")
+        check_literals(self)
         if not 0.0 <= self.smoothing_gain <= 1.0:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
