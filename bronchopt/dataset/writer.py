@@ -71,7 +71,8 @@ from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
 from bronchopt.geometry.se3 import rotation_angle
 from bronchopt.geometry.tum import write_tum
 from bronchopt.images import DEPTH_SCALE, write_depth_png, write_rgb_png
-from bronchopt.render.appearance import AppearanceConfig, Shader
+from bronchopt.render.appearance import (AppearanceConfig, Shader, add_appearance_arguments, check_appearance,
+                                          make_shader)
 from bronchopt.render.raycast import Raycaster
 
 FORMAT = "bronchopt-dataset/1"
@@ -98,6 +99,8 @@ class DatasetConfig:
             number of training poses (train); None = every `step_mm` (benchmark) or total length /
             step_mm (train).
         balanced: target levels round-robin per frame, for equal counts per level.
+        look: "default", "randomized" or FILE.py:NAME (`render.appearance.make_shader`).
+        style: CycleGAN generator checkpoint translating every frame, or None.
     """
 
     mode: Literal["benchmark", "train"]
@@ -107,6 +110,8 @@ class DatasetConfig:
     appearance: AppearanceConfig
     pairs_per_case: int | None = None
     balanced: bool = False
+    look: str = "default"
+    style: str | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -116,6 +121,8 @@ class DatasetConfig:
             "one_pair_per_frame": True,
             "covisibility": "ray test of a covis_grid^2 grid of ground-truth surface points",
             "bronchopt": __version__,
+            **({"look": self.look} if self.look != "default" else {}),
+            **({"style": self.style} if self.style is not None else {}),
         }
 
 
@@ -143,7 +150,8 @@ class _WorkerState:
     def load(cls, config: DatasetConfig, case_idx: int, case_dir: Path, out_dir: Path) -> "_WorkerState":
         case = load_case(case_dir)
         raycaster = Raycaster.from_mesh(case.mesh)
-        return cls(config, case_idx, out_dir, raycaster, Shader(raycaster, config.appearance), case.sdf)
+        shader = make_shader(raycaster, config.appearance, config.look, config.style)
+        return cls(config, case_idx, out_dir, raycaster, shader, case.sdf)
 
 
 _STATE: _WorkerState | None = None
@@ -178,7 +186,7 @@ def _render_frame(task: _Task) -> dict:
     st = _STATE
     cfg = st.config
     cam = cfg.camera
-    ss_pose, ss_noise, ss_noise_init = np.random.SeedSequence([cfg.seed, st.case_idx, task.frame_id]).spawn(3)
+    ss_pose, ss_noise, ss_noise_init, ss_look = np.random.SeedSequence([cfg.seed, st.case_idx, task.frame_id]).spawn(4)
     hits = st.raycaster.cast(task.T_gt, cam)
     points = grid_surface_points(hits.depth[0].numpy(), task.T_gt, cam, cfg.sampling.covis_grid)
     init = sample_initial_pose(task.T_gt, points, st.raycaster, st.sdf, cam, cfg.sampling,
@@ -189,13 +197,14 @@ def _render_frame(task: _Task) -> dict:
     else:
         T_gt_t = torch.as_tensor(task.T_gt)
         files = _frame_files(st.out_dir, task.frame_id, cfg.mode)
-        rgb = st.shader(hits, T_gt_t, cam, seed=_noise_seed(ss_noise))
+        rgb = st.shader(hits, T_gt_t, cam, seed=_noise_seed(ss_noise), look_seed=_noise_seed(ss_look))
         write_rgb_png(files[0], rgb[0])
         write_depth_png(files[1], hits.depth[0])
         if cfg.mode == "train":
             T_init_t = torch.as_tensor(init.T_world_cam)
             hits_init = st.raycaster.cast(init.T_world_cam, cam)
-            write_rgb_png(files[2], st.shader(hits_init, T_init_t, cam, seed=_noise_seed(ss_noise_init))[0])
+            write_rgb_png(files[2], st.shader(hits_init, T_init_t, cam, seed=_noise_seed(ss_noise_init),
+                                             look_seed=_noise_seed(ss_look))[0])
             write_depth_png(files[3], hits_init.depth[0])
         record.update(
             dropped=False, level=init.level, pose_distance=init.distance, init=list(init.fields),
@@ -397,6 +406,8 @@ def make_dataset(
     progress: bool = True,
     step_mm: float = 5.0,
     appearance: AppearanceConfig | None = None,
+    look: str = "default",
+    style: str | Path | None = None,
 ) -> dict:
     """Render a dataset from prepared cases into `out`; returns the dataset.json content.
 
@@ -416,6 +427,8 @@ def make_dataset(
         progress: show a tqdm progress bar on stderr.
         step_mm: ground-truth pose spacing along the centerlines (benchmark; train: default count).
         appearance: shading settings (default `AppearanceConfig()`); `appearance_seed` sets its texture seed.
+        look: "default", "randomized" (a look per frame, shared by a frame's two views) or FILE.py:NAME.
+        style: CycleGAN generator checkpoint translating every rendered frame (`--style`).
     Raises:
         InputError: bad options, a folder that is not a prepared case, two cases with the same name, an
             output that is not empty (without `resume`), not writable, or holds another run.
@@ -425,7 +438,8 @@ def make_dataset(
     sampling = _check_options(mode, seed, camera, max_trans_mm, max_rot_rad, pairs_per_case, workers, step_mm)
     appearance = AppearanceConfig(**{**asdict(appearance or AppearanceConfig()), "texture_seed": int(appearance_seed)})
     config = DatasetConfig(mode=mode, seed=int(seed), camera=camera, sampling=sampling, appearance=appearance,
-                           pairs_per_case=pairs_per_case, balanced=bool(balanced))
+                           pairs_per_case=pairs_per_case, balanced=bool(balanced), look=look,
+                           style=check_appearance(look, style))
     out = Path(out)
     if not case_dirs:
         raise InputError("Give at least one prepared case folder.")
@@ -506,6 +520,7 @@ def add_make_dataset_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--balanced", action="store_true", help="equal numbers of easy, medium and hard pairs")
     p.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
+    add_appearance_arguments(p)
     p.set_defaults(func=run_make_dataset)
     return p
 
@@ -515,7 +530,8 @@ def run_make_dataset(args: argparse.Namespace) -> None:
     meta = make_dataset(args.cases, args.out, mode=args.mode, seed=args.seed, camera=camera,
                         max_trans_mm=args.max_trans_mm, max_rot_rad=args.max_rot_rad,
                         appearance_seed=args.appearance_seed, pairs_per_case=args.pairs, balanced=args.balanced,
-                        workers=args.workers, resume=args.resume, step_mm=args.step_mm)
+                        workers=args.workers, resume=args.resume, step_mm=args.step_mm, look=args.appearance,
+                        style=args.style)
     c = meta["counts"]
     dropped = sum(s["frames_dropped"] for s in meta["cases"])
     print(f"dataset {args.out}: {c['total']} pairs over {len(meta['cases'])} case(s) (easy {c['easy']}, "

@@ -19,10 +19,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import torch
 
+import numpy as np
+
+from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
+from bronchopt.render import sensor
+from bronchopt.render.looks import Look, LookRanges, sample_look
 from bronchopt.render.raycast import Raycaster, RayHits, _as_batch_torch
 
 # Lattice period of the value noise in cells; with a 3 mm base cell it repeats every 768 mm, larger
@@ -167,7 +173,14 @@ def exposure_gain(linear: torch.Tensor, valid: torch.Tensor, config: AppearanceC
     Metering uses the brightest channel of every other pixel in each direction (a quarter of the
     image, enough for a percentile); images with no valid pixel get gain 1.
     """
-    low, high = config.exposure_gain_range
+    return metered_gain(linear, valid, config.exposure_percentile, config.exposure_target, config.exposure_gain_range)
+
+
+def metered_gain(linear: torch.Tensor, valid: torch.Tensor, percentile: float, target: float,
+                 gain_range: tuple[float, float]) -> torch.Tensor:
+    """`exposure_gain` with explicit metering settings: gain (B,) bringing the `percentile` brightest
+    valid pixel of `linear (B, H, W, 3)` to `target`, clamped to `gain_range`."""
+    low, high = gain_range
     bright = linear[:, ::2, ::2].amax(-1)
     mask = valid[:, ::2, ::2]
     gains = torch.ones(linear.shape[0], dtype=linear.dtype)
@@ -175,10 +188,10 @@ def exposure_gain(linear: torch.Tensor, valid: torch.Tensor, config: AppearanceC
         values = bright[b][mask[b]]
         if values.numel() == 0:
             continue
-        k = max(1, min(values.numel(), int(round(config.exposure_percentile * values.numel()))))
+        k = max(1, min(values.numel(), int(round(percentile * values.numel()))))
         metered = values.kthvalue(k).values
         if metered > 0:
-            gains[b] = (config.exposure_target / metered).clamp(low, high)
+            gains[b] = (target / metered).clamp(low, high)
     return gains
 
 
@@ -197,10 +210,125 @@ class Shader:
         self.vertex_albedo = mucosa_albedo(vertices, config)
         self.vertex_normals = torch.as_tensor(raycaster.vertex_normals)
 
-    def __call__(self, hits: RayHits, T_world_cam: torch.Tensor, camera: Camera, seed: int = 0) -> torch.Tensor:
-        """(B, 3, H, W) float32 in [0, 1]; see `shade`."""
+    def __call__(self, hits: RayHits, T_world_cam: torch.Tensor, camera: Camera, seed: int = 0,
+                 look_seed: int | None = None) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1]; see `shade`. This look is the same for every frame, so
+        `look_seed` (the frame's look, see `RandomizedShader`) changes nothing."""
         return shade(hits, T_world_cam, camera, self.config, seed=seed,
                      vertex_albedo=self.vertex_albedo, vertex_normals=self.vertex_normals)
+
+
+# Anatomy-fixed fields of the randomised shader: (name, coarsest cell mm, octaves, seed offset).
+# Cells finer than ~2 mm would be under-resolved by a 200k-face airway's ~0.5 mm vertex spacing (the
+# thresholded streaks and spots would show the triangles).
+_FIELDS = (("coarse", 6.0, 3, 11), ("fine", 2.0, 2, 12), ("ridge_wide", 6.0, 2, 13), ("ridge_thin", 3.0, 2, 14),
+           ("spots", 2.0, 2, 15))
+_SPOT_EDGE = 0.04  # width of a spot's edge in spot-field units
+_SPOT_RGB = (0.92, 0.88, 0.78)  # whitish mucus
+_MAX_AUTO_GAIN = 8.0
+
+
+class RandomizedShader:
+    """Bronchoscope shading whose look is drawn per frame from a wide family (`looks.LookRanges`).
+
+    Per mesh (once): five noise fields fixed to the anatomy, evaluated at the vertices (seeded by
+    `config.texture_seed`) -- a coarse (6 mm) and a fine (2 mm) fBm for the mucosa texture, two
+    ridge fields `|2 fbm - 1|` (6 and 3 mm) whose low values are vessel-like streaks, and a 2 mm
+    fBm whose peaks are mucus spots -- and smooth vertex normals. Per frame: a `Look`
+    drawn from `look_seed` (so the views of one pair can share it) colours and mixes the fields,
+    places 1-3 point lights around the lens, and sets the BRDF, exposure, tone curve, colour balance
+    and the sensor effects (`sensor.py`); `seed` draws the sensor noise. Everything is a function of
+    (mesh, texture seed, pose, look seed, noise seed), so the same seeds give the same image.
+
+    Per hit point P (camera frame, mm), smooth unit normal n, view direction v = -P/|P|, and per
+    light j at L_j with l = (L_j - P)/|L_j - P|, r = |L_j - P|, h = normalize(l + v):
+
+        radiance = sum_j I_j ((r_ref^2 + eps^2)/(r^2 + eps^2))^(p/2) (albedo wrap(n.l) + k_s max(n.h, 0)^s [n.l > 0])
+        wrap(x) = max((x + w) / (1 + w), 0)
+
+    then vignetting, exposure (metered or fixed), white balance, the tone curve, blur, noise, the
+    field-of-view mask and a JPEG round trip.
+    """
+
+    def __init__(self, raycaster: Raycaster, config: AppearanceConfig = AppearanceConfig(),
+                 ranges: LookRanges = LookRanges()) -> None:
+        self.config = config
+        self.ranges = ranges
+        vertices = torch.as_tensor(raycaster.vertices, dtype=torch.float32)
+        fields = []
+        for name, scale, octaves, offset in _FIELDS:
+            cfg = AppearanceConfig(texture_scale_mm=scale, texture_octaves=octaves,
+                                   texture_seed=config.texture_seed * 101 + offset)
+            n = fractal_noise(vertices, cfg)
+            fields.append((2.0 * n - 1.0).abs() if name.startswith("ridge") else n)
+        self.vertex_fields = torch.stack(fields, dim=-1)  # (V, 5)
+        self.vertex_normals = torch.as_tensor(raycaster.vertex_normals)
+
+    def look(self, look_seed: int) -> Look:
+        """The frame's look drawn from `look_seed`."""
+        return sample_look(np.random.default_rng(int(look_seed)), self.ranges)
+
+    def __call__(self, hits: RayHits, T_world_cam: torch.Tensor, camera: Camera, seed: int = 0,
+                 look_seed: int | None = None) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1] under the look drawn from `look_seed` (default: `seed`)."""
+        return self.render(hits, T_world_cam, camera, self.look(seed if look_seed is None else look_seed), seed)
+
+    def render(self, hits: RayHits, T_world_cam: torch.Tensor, camera: Camera, look: Look,
+               seed: int = 0) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1] of the hits under `look`; `seed` draws the sensor noise."""
+        valid = hits.valid
+        B = valid.shape[0]
+        points = hits.points_cam(camera)  # (B, H, W, 3) mm
+        R = _as_batch_torch(T_world_cam, B)[:, None, :3, :3].to(torch.float32)
+        normals = torch.nn.functional.normalize(hits.interpolate(self.vertex_normals), dim=-1) @ R
+        view = -torch.nn.functional.normalize(points, dim=-1)
+        albedo, gloss = self._albedo(hits.interpolate(self.vertex_fields), look)
+
+        eps2 = look.falloff_epsilon_mm**2
+        reference = (look.reference_distance_mm**2 + eps2) ** (0.5 * look.falloff_power)
+        radiance = torch.zeros_like(points)
+        for position, intensity in zip(look.light_positions_mm, look.light_intensities):
+            to_light = torch.tensor(position, dtype=torch.float32) - points
+            r2 = (to_light * to_light).sum(-1)
+            light = to_light * r2.clamp_min(1e-12).rsqrt()[..., None]
+            n_dot_l = (normals * light).sum(-1)
+            half = torch.nn.functional.normalize(light + view, dim=-1)
+            n_dot_h = (normals * half).sum(-1).clamp_min(0.0)
+            lit = n_dot_l > 0
+            falloff = intensity * reference * (r2 + eps2).pow(-0.5 * look.falloff_power)
+            specular = gloss * (n_dot_h.pow(look.shininess) * lit)
+            diffuse = ((n_dot_l + look.wrap) / (1.0 + look.wrap)).clamp_min(0.0)
+            radiance += falloff[..., None] * (albedo * diffuse[..., None] + specular[..., None])
+
+        linear = radiance * sensor.vignette(camera, look.vignetting_strength)[None, :, :, None] * valid[..., None]
+        if look.auto_exposure:
+            gain = metered_gain(linear, valid, look.exposure_percentile, look.exposure_target, (0.01, _MAX_AUTO_GAIN))
+        else:
+            gain = torch.full((B,), look.exposure_gain)
+        linear = linear * gain[:, None, None, None] * torch.tensor(look.white_balance, dtype=torch.float32)
+        image = sensor.tone_curve(linear, look.gamma, look.tone_contrast).permute(0, 3, 1, 2).contiguous()
+        image = sensor.gaussian_blur(image, look.blur_sigma_px)
+        image = sensor.sensor_noise(image, look.read_noise, look.shot_noise, torch.Generator().manual_seed(int(seed)))
+        image = image * sensor.fov_mask(camera, look.fov_radius)
+        return sensor.jpeg_roundtrip(image, look.jpeg_quality)
+
+    @staticmethod
+    def _albedo(fields: torch.Tensor, look: Look) -> tuple[torch.Tensor, torch.Tensor]:
+        """Linear albedo (B, H, W, 3) and specular weight (B, H, W) from the interpolated fields (B, H, W, 5)."""
+        coarse, fine, ridge_wide, ridge_thin, spots = fields.unbind(-1)
+        texture = coarse + look.texture_fine * (fine - coarse)
+        t = (0.5 + look.texture_contrast * (texture - 0.5)).clamp(0.0, 1.0)[..., None]
+        base = torch.tensor(look.mucosa_rgb)
+        albedo = base + (look.texture_strength * t) * (torch.tensor(look.tint_rgb) - base)
+        if look.vessel_strength > 0:
+            streak = (1.0 - torch.minimum(ridge_wide, 1.5 * ridge_thin) / look.vessel_width).clamp(0.0, 1.0)
+            albedo = albedo + (look.vessel_strength * streak)[..., None] * (torch.tensor(look.vessel_rgb) - albedo)
+        gloss = torch.full_like(coarse, look.specular_strength)
+        if look.spot_strength > 0:
+            spot = look.spot_strength * ((spots - look.spot_threshold) / _SPOT_EDGE).clamp(0.0, 1.0)
+            albedo = albedo + (0.6 * spot)[..., None] * (torch.tensor(_SPOT_RGB) - albedo)
+            gloss = gloss * (1.0 + 4.0 * spot) + 0.3 * spot
+        return albedo, gloss
 
 
 def mucosa_albedo(points_world: torch.Tensor, config: AppearanceConfig = AppearanceConfig()) -> torch.Tensor:
@@ -262,3 +390,78 @@ def _value_noise(q: torch.Tensor, perm: torch.Tensor, values: torch.Tensor) -> t
     v = v[0] + wx * (v[1] - v[0])  # (2, 2, N) [y, z]
     v = v[0] + wy * (v[1] - v[0])  # (2, N) [z]
     return v[0] + wz * (v[1] - v[0])
+
+
+APPEARANCES = ("default", "randomized")
+
+
+def make_shader(raycaster: Raycaster, config: AppearanceConfig = AppearanceConfig(), appearance: str = "default",
+                style: str | None = None):
+    """The frame shader of a dataset: `shader(hits, T_world_cam, camera, seed=, look_seed=) -> (B, 3, H, W)`.
+
+    Args:
+        raycaster: the case's mesh.
+        config: shading settings (its `texture_seed` seeds every anatomy-fixed texture).
+        appearance: "default" (`Shader`: the one fixed look), "randomized" (`RandomizedShader`: a look
+            per frame), or `FILE.py:NAME` -- a factory `NAME(raycaster, config) -> shader` in a Python
+            file (how `benchmarks/looks.py` keeps looks that training never sees).
+        style: a CycleGAN generator checkpoint (`bronchopt train cyclegan`) that translates every
+            rendered frame (`render/style.py`), or None.
+    Raises:
+        InputError: an unknown appearance, a factory file or name that is missing, a bad checkpoint.
+    """
+    factory = appearance_factory(appearance)
+    shader = factory(raycaster, config)
+    if style is not None:
+        from bronchopt.render.style import StyledShader
+
+        shader = StyledShader(shader, style)
+    return shader
+
+
+def appearance_factory(appearance: str):
+    """The shader factory `(raycaster, config) -> shader` an appearance name stands for (see `make_shader`)."""
+    if appearance == "default":
+        return Shader
+    if appearance == "randomized":
+        return RandomizedShader
+    path, sep, name = appearance.rpartition(":")
+    if not sep or not path.endswith(".py"):
+        raise InputError(f"Unknown appearance {appearance!r}: use one of {', '.join(APPEARANCES)} or FILE.py:NAME.")
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such appearance file.")
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_bronchopt_look_{Path(path).stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    factory = getattr(module, name, None)
+    if not callable(factory):
+        raise InputError(f"{path} has no appearance factory named {name!r}.")
+    return factory
+
+
+def check_appearance(appearance: str, style: str | Path | None) -> str | None:
+    """Validate a dataset's `appearance` and `style` before any work; returns the style as a string.
+
+    Raises:
+        InputError: as `make_shader` would.
+    """
+    appearance_factory(appearance)
+    if style is None:
+        return None
+    from bronchopt.render.style import load_style
+
+    load_style(style)
+    return str(style)
+
+
+def add_appearance_arguments(parser) -> None:
+    """`--appearance` and `--style` of `bronchopt make-dataset`."""
+    parser.add_argument("--appearance", default="default", metavar="LOOK",
+                        help="default (the one fixed look), randomized (a look per frame from a wide family, for "
+                             "training), or FILE.py:NAME (a factory in a Python file, e.g. "
+                             "benchmarks/looks.py:two_led) (default: default)")
+    parser.add_argument("--style", type=Path, metavar="GENERATOR",
+                        help="CycleGAN generator (RUN/generator.pt from `bronchopt train cyclegan`) applied to "
+                             "every rendered frame")
