@@ -168,7 +168,7 @@ class LookRanges:
     auto_exposure_probability: float = 0.75
     exposure_percentile: Range = (0.85, 0.99)
     exposure_target: Range = (0.5, 1.25)
-    exposure_gain: Range = (0.3, 2.0)
+    exposure_gain: Range = (0.1, 1.0)
     white_balance: Range = (0.8, 1.25)
     gamma: Range = (1.6, 2.8)
     tone_contrast: Range = (-0.4, 0.8)

@@ -1,0 +1,1 @@
+"""Loss functions shared by training and registration: pure functions of (prediction, target)."""
