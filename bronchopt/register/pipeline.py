@@ -55,8 +55,9 @@ from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
 from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import resize_rgb
-from bronchopt.models.encoder import BronchoEncoder, depth_to_input, rgb_to_input
+from bronchopt.images import resize_rgb
+from bronchopt.images import depth_to_input, rgb_to_input
+from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.register.base import Frame, RegistrationResult
 from bronchopt.register.diffrend import DepthEstimator, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig
@@ -174,7 +175,7 @@ def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Liter
     """A pipeline from the weights in `weights` (default: the package's): the encoder `encoder.pt`
     (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it."""
     from bronchopt.models.encoder import load_encoder
-    from bronchopt.models.pose_net import load_pose_head
+    from bronchopt.models.pose_head import load_pose_head
 
     weights = Path(weights)
     enc = load_encoder(weights / _ENCODERS[encoder])

@@ -1,7 +1,7 @@
 """Fine-tune the Broncho Encoder with InfoNCE (`bronchopt train encoder`; network in `models/encoder.py`).
 
 Data: dataset folders written by `bronchopt make-dataset`, the same views as the depth task
-(`train.depth.DepthViews`: the frame at every true pose and, for train-mode folders, the view at every
+(`train.data.DepthViews`: the frame at every true pose and, for train-mode folders, the view at every
 initial pose; each RGB frame with its rendered depth, resized once to `size x size` and cached, about
 80 KB per view at 128 px). Train on procedural phantoms only.
 
@@ -57,25 +57,22 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from bronchopt import fileio
-from bronchopt.config import check_keys
 from bronchopt.errors import InputError
-
-from bronchopt.models.encoder import (ENCODER_PRESETS, BronchoEncoder, EncoderConfig, depth_to_input, load_dinov3,
-                                      load_encoder, rgb_to_input, save_encoder)
+from bronchopt.losses.infonce import info_nce, retrieval_accuracy
+from bronchopt.images import depth_to_input, rgb_to_input
+from bronchopt.models.encoder import ENCODER_PRESETS, BronchoEncoder, EncoderConfig, load_dinov3, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.depth import DepthViews
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
+from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 
 __all__ = [
     "EncoderTaskConfig",
@@ -83,8 +80,6 @@ __all__ = [
     "ContrastiveOutput",
     "ContrastiveEncoder",
     "EncoderTask",
-    "info_nce",
-    "retrieval_accuracy",
     "train_encoder",
     "add_train_encoder_parser",
     "DEFAULT_TRAIN",
@@ -161,52 +156,13 @@ class EncoderTaskConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "EncoderTaskConfig":
-        d = check_keys(cls, d)
-        if "encoder" in d:
-            d["encoder"] = EncoderConfig.from_dict(d["encoder"])
-        tuples = {f.name for f in fields(cls) if str(f.type).startswith("tuple")}
-        return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()})
-
-
-# --- losses ----------------------------------------------------------------------------------------
-
-def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float) -> torch.Tensor:
-    """Symmetric InfoNCE between matched rows (a_i with b_i).
-
-    Args:
-        a, b: (N, P) embeddings (any scale; they are L2-normalised here), row i of a matches row i of b.
-        temperature: T > 0.
-    Returns:
-        Scalar, float32 or wider: `½ [CE(S, I) + CE(Sᵀ, I)]` with `S_ij = cos(a_i, b_j) / T`, i.e. the
-        mean over rows of `-log softmax(S)_ii`, both ways. Between 0 (perfect, low T) and, for
-        embeddings that tell nothing apart, log N.
-    """
-    if a.ndim != 2 or a.shape != b.shape:
-        raise ValueError(f"a and b must both be (N, P), got {tuple(a.shape)} and {tuple(b.shape)}")
-    dtype = torch.promote_types(a.dtype, torch.float32)
-    a = F.normalize(a.to(dtype), dim=1)
-    b = F.normalize(b.to(dtype), dim=1)
-    logits = a @ b.T / temperature
-    target = torch.arange(a.shape[0], device=a.device)
-    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
-
-
-@torch.no_grad()
-def retrieval_accuracy(a: torch.Tensor, b: torch.Tensor) -> float:
-    """a, b: (N, P) -> fraction of rows whose most similar row (cosine) on the other side is their match,
-    mean of a -> b and b -> a."""
-    s = F.normalize(a.float(), dim=1) @ F.normalize(b.float(), dim=1).T
-    target = torch.arange(a.shape[0], device=a.device)
-    return 0.5 * float((s.argmax(1) == target).float().mean() + (s.argmax(0) == target).float().mean())
 
 
 # --- data ------------------------------------------------------------------------------------------
 
 class ContrastiveViews(DepthViews):
     """Every pose's RGB frame and rendered depth of some dataset folders, resized to `size`, cached in
-    memory (uint8 RGB, float16 depth): the views and the resizing of `train.depth.DepthViews`.
+    memory (uint8 RGB, float16 depth): the views and the resizing of `train.data.DepthViews`.
 
     Each item: rgb (3, S, S) float32 in [0, 1]; depth (S, S) float32 mm, 0 = no surface.
 
@@ -266,7 +222,7 @@ class ContrastiveEncoder(nn.Module):
 
 # --- the task --------------------------------------------------------------------------------------
 
-class EncoderTask:
+class EncoderTask(Task):
     """InfoNCE loss of a `ContrastiveEncoder` on a batch {rgb (B, 3, S, S), depth (B, S, S) mm}."""
 
     VAL_CELL_SEED = 0
@@ -311,7 +267,6 @@ class EncoderTask:
     def views(self, rgb: torch.Tensor, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """The two augmented variants of every pose: (2B, 3, S, S) encoder input, rows i and B + i being
         pose i's (see the module docstring). Draws from `generator`; the inputs are not edited."""
-        c = self.config
         B = rgb.shape[0]
         rgb, depth = augment.random_dihedral(rgb, depth, generator=generator)
         is_depth = self._modalities(B, generator)
@@ -418,14 +373,19 @@ def train_encoder(
     if init_path is not None and not resume:
         _load_init(model.encoder, init_path)
     history = fit(model, EncoderTask(task_config), train_views, val_views, train_config, out, config,
-                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train encoder")
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train encoder",
+                  weights=[] if init_path is None else [init_path], datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(model, out, history, train_config, config, "bronchopt-encoder-meta/1",
                             counted=model.encoder)
-    save_encoder(model.encoder.cpu(), Path(out) / EXPORT,
-                 meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds")} | {"init": config["init"]})
-    fileio.write_json(Path(out) / META, meta)
+
+    def export() -> None:
+        save_encoder(model.encoder.cpu(), Path(out) / EXPORT,
+                     meta={k: meta[k] for k in ("parameters", "best_epoch", "train_seconds")} | {"init": config["init"]})
+        fileio.write_json(Path(out) / META, meta)
+
+    on_main(export)
     return meta
 
 
@@ -460,6 +420,8 @@ def run_train_encoder(args: argparse.Namespace) -> None:
     train_config = loop_config(args, DEFAULT_TRAIN)
     meta = train_encoder(args.data, args.out, val=args.val, train_config=train_config, task_config=task_config,
                          init=args.init, resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = (f", validation loss {best['val_loss']:.4f} (RGB-depth top-1 {best['val_top1']:.2f})"
            if best.get("val_loss") is not None else "")

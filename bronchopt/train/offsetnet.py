@@ -4,11 +4,11 @@ Data: train-mode dataset folders written by `bronchopt make-dataset --mode train
 folder has no views at the initial poses and is refused). Each pair gives the frame at the true pose
 (images/), the view rendered at the initial pose (depths_init/, or images_init/ for `view="rgb"`),
 `T_gt` and `T_init`. Train on procedural phantoms only: a real case used for evaluation must never be
-in the training data. Every image is resized once to `size x size` (`resize_frame`: RGB bilinear with
-antialiasing, then 8-bit; depth by `train.depth.resize_depth`) and kept in memory with the poses
+in the training data. Every image is resized once to `size x size` (`images.resize_frame`: RGB bilinear with
+antialiasing, then 8-bit; depth by `images.resize_depth`) and kept in memory with the poses
 (float32): about 48 KB per pair at 128 px with a depth view, 64 KB with an RGB view.
 
-Loss: the pose network's `L_pose` (`train/pose_loss.py`, `PoseLossConfig` weights) of the one-shot
+Loss: the pose network's `L_pose` (`losses/pose.py`, `PoseLossConfig` weights) of the one-shot
 prediction `T_hat = T_init exp(delta)`, batch mean:
 
     L = lambda_t angle(t_hat, t) + lambda_rot ||log(R_hat^T R)|| + lambda_tm | |t_hat| - |t| |
@@ -45,18 +45,16 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from bronchopt import fileio
-from bronchopt.config import check_keys
 from bronchopt.dataset.reader import BenchmarkDataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
 
-from bronchopt.models.depth_net import resize_frame
-from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, save_offsetnet
+from bronchopt.images import resize_depth, resize_frame, uint8_to_float
+from bronchopt.models.offsetnet import DEFAULT_SIZE, OffsetNet, OffsetNetConfig, save_offsetnet
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import data_summary, split_train_val
-from bronchopt.train.depth import resize_depth
-from bronchopt.train.loop import StepOutput, TrainConfig, best_export_meta, fit
-from bronchopt.train.pose_loss import PoseLossConfig, pose_loss
+from bronchopt.train.data import data_summary, dataset_jsons, split_train_val
+from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
+from bronchopt.losses.pose import PoseLossConfig, pose_loss
 
 __all__ = [
     "OffsetTaskConfig",
@@ -70,7 +68,6 @@ __all__ = [
 ]
 
 EXPORT = "offsetnet.pt"
-DEFAULT_SIZE = 128
 # The CLI's default recipe (see the module docstring for what it costs).
 DEFAULT_EPOCHS = 20
 DEFAULT_BATCH = 32
@@ -116,17 +113,6 @@ class OffsetTaskConfig:
         d["loss"] = asdict(self.loss)
         return d
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "OffsetTaskConfig":
-        d = check_keys(cls, d)
-        if "net" in d:
-            d["net"] = OffsetNetConfig.from_dict(d["net"])
-        if "loss" in d:
-            d["loss"] = PoseLossConfig.from_dict(d["loss"])
-        for name in ("gain_range", "gamma_range", "channel_gain_range"):
-            if name in d:
-                d[name] = tuple(d[name])
-        return cls(**d)
 
 
 # --- data ------------------------------------------------------------------------------------------
@@ -182,13 +168,13 @@ class OffsetPairs(Dataset):
         if index not in self._cache:
             self._cache[index] = self._load(index)
         rgb, view, T_gt, T_init = self._cache[index]
-        view = view.float() if self.view == "depth" else view.float() / 255.0
-        return {"rgb": rgb.float() / 255.0, "view": view, "T_gt": T_gt.clone(), "T_init": T_init.clone()}
+        view = view.float() if self.view == "depth" else uint8_to_float(view)
+        return {"rgb": uint8_to_float(rgb), "view": view, "T_gt": T_gt.clone(), "T_init": T_init.clone()}
 
 
 # --- the task --------------------------------------------------------------------------------------
 
-class OffsetTask:
+class OffsetTask(Task):
     """Loss of OffsetNet on a batch {rgb (B, 3, S, S), view (B, S, S) or (B, 3, S, S), T_gt, T_init (B, 4, 4)}."""
 
     def __init__(self, config: OffsetTaskConfig) -> None:
@@ -265,13 +251,18 @@ def train_offsetnet(
     torch.manual_seed(train_config.seed)
     net = OffsetNet(task_config.net)
     history = fit(net, OffsetTask(task_config), train_pairs, val_pairs, train_config, out, config,
-                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train offsetnet")
+                  resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train offsetnet",
+                  datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(net, out, history, train_config, config, "bronchopt-offsetnet-meta/1", size=size)
-    save_offsetnet(net.cpu(), Path(out) / EXPORT,
-                   meta={k: meta[k] for k in ("size", "parameters", "best_epoch", "train_seconds")})
-    fileio.write_json(Path(out) / "offsetnet.json", meta)
+
+    def export() -> None:
+        save_offsetnet(net.cpu(), Path(out) / EXPORT,
+                       meta={k: meta[k] for k in ("size", "parameters", "best_epoch", "train_seconds")})
+        fileio.write_json(Path(out) / "offsetnet.json", meta)
+
+    on_main(export)
     return meta
 
 
@@ -302,6 +293,8 @@ def run_train_offsetnet(args: argparse.Namespace) -> None:
     train_config = loop_config(args)
     meta = train_offsetnet(args.data, args.out, val=args.val, train_config=train_config, task_config=task,
                            resume=args.resume)
+    if distributed()[0] != 0:  # rank 0 reports
+        return
     best = meta["best"]
     val = (f", validation loss {best['val_loss']:.4f} ({best['val_trans_mm']:.2f} mm, {best['val_rot_rad']:.3f} rad)"
            if best.get("val_loss") is not None else "")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import pytest
 import torch
@@ -13,9 +12,9 @@ from bronchopt.errors import InputError
 from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_train_parser
-from bronchopt.train.encoder import (ContrastiveEncoder, ContrastiveViews, EncoderTask, EncoderTaskConfig, info_nce,
-                                     retrieval_accuracy, train_encoder)
+from bronchopt.train.encoder import ContrastiveEncoder, ContrastiveViews, EncoderTask, EncoderTaskConfig, train_encoder
 from bronchopt.train.loop import TrainConfig
+from bronchopt.config import from_dict
 
 TINY = EncoderConfig(patch_size=8, dim=32, depth=1, heads=2, n_registers=1, layerscale_init=0.1)
 TASK = EncoderTaskConfig(encoder=TINY, size=32, proj_dim=16, dense_samples=8)
@@ -105,21 +104,6 @@ def test_dihedral_group_and_pairs_move_together():
         augment.random_dihedral(torch.zeros(2, 3, 4, 5), generator=_g(0))
 
 
-# --- InfoNCE -------------------------------------------------------------------------------------
-
-def test_info_nce_hand_values():
-    eye = torch.eye(6)
-    assert info_nce(eye, 3.0 * eye, temperature=0.01).item() < 1e-6  # matched and orthogonal
-    same = torch.ones(6, 4)
-    assert info_nce(same, same, temperature=0.1).item() == pytest.approx(math.log(6), rel=1e-6)
-    # two orthogonal pairs at T = 1: -log(e / (e + 1)) for each row
-    assert info_nce(torch.eye(2), torch.eye(2), 1.0).item() == pytest.approx(math.log(1 + math.exp(-1)), rel=1e-6)
-    swapped = torch.eye(6)[[1, 0, 2, 3, 4, 5]]
-    assert info_nce(eye, swapped, 0.01) > 10  # a wrong match costs ~ (1 - 0) / T
-    assert retrieval_accuracy(eye, swapped) == pytest.approx(4 / 6)
-    assert retrieval_accuracy(eye, eye) == 1.0
-
-
 # --- views and model ------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -180,12 +164,12 @@ def test_model_output_shapes():
 
 
 def test_config_round_trip_and_bad_settings():
-    back = EncoderTaskConfig.from_dict(json.loads(json.dumps(TASK.to_dict())))
+    back = from_dict(EncoderTaskConfig, json.loads(json.dumps(TASK.to_dict())))
     assert back == TASK
     with pytest.raises(InputError, match="patch size"):
         EncoderTaskConfig(size=100)
     with pytest.raises(ValueError, match="unknown"):
-        EncoderTaskConfig.from_dict({"sizes": 64})
+        from_dict(EncoderTaskConfig, {"sizes": 64})
 
 
 # --- checkpoint file ------------------------------------------------------------------------------

@@ -16,9 +16,10 @@ from bronchopt.models.offsetnet import OffsetNet, OffsetNetConfig, load_offsetne
 from bronchopt.register.base import Frame, check_result
 from bronchopt.register.offsetnet import OffsetNetMethod
 from bronchopt.train.cli import add_train_parser
-from bronchopt.train.depth import resize_depth
+from bronchopt.images import resize_depth
 from bronchopt.train.loop import BEST, TrainConfig, load_checkpoint
 from bronchopt.train.offsetnet import OffsetPairs, OffsetTask, OffsetTaskConfig, train_offsetnet
+from bronchopt.config import from_dict
 
 torch.set_num_threads(1)
 
@@ -95,14 +96,14 @@ def test_interrupted_run_exports_a_checkpoint_that_reads_back(tiny_depth_data, t
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
     assert config["offsetnet"]["size"] == SIZE and config["pairs"] == {"train": 24, "val": 0}
-    assert OffsetTaskConfig.from_dict(config["offsetnet"]) == tiny_task()
+    assert from_dict(OffsetTaskConfig, config["offsetnet"]) == tiny_task()
     assert meta["best_epoch"] == 1 and len(meta["epochs"]) == 1 and meta["size"] == SIZE
     assert json.loads((out / "offsetnet.json").read_text())["parameters"] == meta["parameters"]
 
     loaded = load_offsetnet(out / "offsetnet.pt")
     assert loaded.config == TINY and loaded.meta["size"] == SIZE
     ref = OffsetNet(TINY)
-    ref.load_state_dict({k: v.half().float() for k, v in load_checkpoint(out, BEST)["model"].items()})
+    ref.load_state_dict({k: v.half().float() for k, v in load_checkpoint(out, BEST)["models"]["model"].items()})
     batch = batch_of(OffsetPairs([load_dataset(tiny_depth_data)], SIZE), 4)
     with torch.no_grad():
         a = loaded(batch["rgb"], batch["view"], batch["T_init"]).delta

@@ -3,16 +3,21 @@ down, a zero MLP head, iterate_features against iterate, the run end to end, and
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA
-from bronchopt.models.depth_net import resize_rgb
-from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, rgb_to_input, save_encoder
+from bronchopt.images import resize_rgb
+from bronchopt.images import rgb_to_input
+from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
-from bronchopt.models.pose_net import PoseNet, PoseNetConfig, load_pose_head
+from bronchopt.models.pose_head import load_pose_head
+from bronchopt.models.pose_net import FeatureLoop, PoseNet, PoseNetConfig
+from bronchopt.provenance import sha256_file
 from bronchopt.train.loop import TrainConfig
 from bronchopt.train.pose import PoseFeaturePairs, PoseTask, PoseTaskConfig, train_pose
 
@@ -59,7 +64,7 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch(pairs, head):
     task = PoseTask(task_config, pairs.feature_camera, pairs.renderers, pairs.render_camera)
     batch = torch.utils.data.default_collate([pairs[i] for i in range(8)])
     torch.manual_seed(1)
-    net = task_config.build()
+    net = FeatureLoop(task_config.build())
     opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
     first = None
     for _ in range(15):
@@ -129,6 +134,13 @@ def test_train_pose_end_to_end_exports_a_loadable_head(tiny_depth_data, encoder_
         net, size = load_pose_head(out / "pose_net.pt")
         assert size == 32 and isinstance(net, PoseNet if head == "poseopt" else PoseMLP)
         assert (out / "loss.png").is_file() and (out / "pose_net.json").is_file()
+        # provenance.json: the config, the encoder's and the dataset's hashes, the code version
+        (call,) = json.loads((out / "provenance.json").read_text())["calls"]
+        assert call["config"] == json.loads((out / "config.json").read_text()) and call["resumed"] is False
+        assert call["weights"] == {str(encoder_file.resolve()): sha256_file(encoder_file)}
+        assert call["datasets"] == [{"path": str((tiny_depth_data / "dataset.json").resolve()),
+                                     "sha256": sha256_file(tiny_depth_data / "dataset.json")}]
+        assert call["code"]["bronchopt"] and "torch" in call["code"]
 
 
 def test_input_errors(tiny_depth_data, encoder_file, tmp_path):
