@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from bronchopt.config import from_dict
 from bronchopt.models.checkpoint import build_from_checkpoint, save_checkpoint
 
 GENERATOR_FORMAT = "bronchopt-cyclegan-generator/1"
@@ -191,4 +192,4 @@ def save_generator(generator: ResnetGenerator, path: str | Path, meta: dict | No
 def load_generator(path: str | Path) -> tuple[ResnetGenerator, dict]:
     """(generator in eval mode, payload with "config" and "meta"); InputError for a bad file."""
     return build_from_checkpoint(path, GENERATOR_FORMAT, "CycleGAN generator", "bronchopt train cyclegan",
-                                 lambda cfg: ResnetGenerator(GeneratorConfig(**cfg)))
+                                 lambda cfg: ResnetGenerator(from_dict(GeneratorConfig, cfg)))

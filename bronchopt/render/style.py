@@ -15,12 +15,10 @@ import argparse
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 from bronchopt.errors import InputError
-from bronchopt.images import read_rgb_array, rgb_to_tensor, write_rgb_png
+from bronchopt.images import read_rgb_array, resize_rgb, rgb_to_tensor, write_rgb_png
 from bronchopt.models.cyclegan import ResnetGenerator, from_gan, load_generator, to_gan
-from bronchopt.models.depth_net import resize_rgb
 
 
 def load_style(path: str | Path) -> tuple[ResnetGenerator, int]:
@@ -38,7 +36,7 @@ def translate(generator: ResnetGenerator, rgb: torch.Tensor, size: int) -> torch
         return from_gan(generator(to_gan(rgb)))
     small = resize_rgb(rgb, size)
     change = from_gan(generator(to_gan(small))) - small
-    return (rgb + F.interpolate(change, size=(H, W), mode="bilinear", align_corners=False)).clamp(0.0, 1.0)
+    return (rgb + resize_rgb(change, (H, W))).clamp(0.0, 1.0)
 
 
 class StyledShader:

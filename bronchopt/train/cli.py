@@ -23,6 +23,7 @@ TASK_MODULES: dict[str, str] = {
     "bronchopt.train.pose": "add_train_pose_parser",
     "bronchopt.train.offsetnet": "add_train_offsetnet_parser",
     "bronchopt.train.all": "add_train_all_parser",
+    "bronchopt.train.cyclegan": "add_train_cyclegan_parser",
 }
 
 

@@ -14,8 +14,10 @@ optimisers: first the generators G: A -> B and F: B -> A with the discriminators
 
 (S: `losses.gan.structure_loss`, which keeps the rendered anatomy in place), then the discriminators on
 real images against fakes drawn from an `ImagePool` of past generator outputs. Adam (lr 2e-4,
-betas 0.5/0.999) for both; the learning rate is constant for `epochs` then decays linearly to zero
-over `decay_epochs` (`lr_factor`).
+betas 0.5/0.999) for both, through the one trainer loop (`train/loop.py`: two optimisers, one
+alternating `step`). The anchor keeps the rate for `epochs` and then decays it linearly to zero over
+`decay_epochs`; the loop offers cosine or constant schedules, so the run uses the cosine one over
+`epochs + decay_epochs` (no warm-up).
 
 Presets (`PRESETS`): `tiny` for tests (32 px, ngf 8, 1 block), `cpu` (128 px, 6 blocks, ngf 16 /
 ndf 32, batch 4: a 2,000 + 2,000 frame run within the hour on 2 cores, see BENCHMARKS.md), and
@@ -24,20 +26,21 @@ ndf 32, batch 4: a 2,000 + 2,000 frame run within the hour on 2 cores, see BENCH
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import torch
 from torch import nn
 from torch.utils.data import Dataset
 
 from bronchopt.errors import InputError
-from bronchopt.images import read_rgb_array
+from bronchopt.images import read_rgb_array, resize_frame
 from bronchopt.losses.gan import discriminator_loss, generator_adversarial_loss, l1, structure_loss
 from bronchopt.models.cyclegan import (DiscriminatorConfig, GeneratorConfig, ImagePool, PatchDiscriminator,
-                                       ResnetGenerator, to_gan)
-from bronchopt.models.depth_net import resize_frame
+                                       ResnetGenerator, save_generator, to_gan)
+from bronchopt.train.loop import StepContext, StepOutput, Task, TrainConfig, fit
 
 
 @dataclass(frozen=True)
@@ -54,8 +57,9 @@ class CycleGANConfig:
         pool: size of each image pool (0 = none).
         lr: Adam learning rate of both optimisers.
         betas: Adam betas.
-        epochs: epochs at the full learning rate.
-        decay_epochs: epochs of linear decay to zero after them.
+        epochs: epochs at the full learning rate (the anchor's n_epochs).
+        decay_epochs: epochs of decay after them (the anchor's n_epochs_decay); the run lasts
+            `epochs + decay_epochs` under the loop's cosine schedule.
         batch_size: image pairs per step.
         flip: random horizontal flips of both domains.
     """
@@ -87,16 +91,8 @@ class CycleGANConfig:
         return self.epochs + self.decay_epochs
 
     def to_dict(self) -> dict:
+        """The JSON form; `bronchopt.config.from_dict(CycleGANConfig, d)` reads it back."""
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "CycleGANConfig":
-        d = dict(d)
-        d["generator"] = GeneratorConfig(**d.get("generator", {}))
-        d["discriminator"] = DiscriminatorConfig(**d.get("discriminator", {}))
-        if "betas" in d:
-            d["betas"] = tuple(d["betas"])
-        return cls(**d)
 
 
 PRESETS: dict[str, CycleGANConfig] = {
@@ -109,47 +105,38 @@ PRESETS: dict[str, CycleGANConfig] = {
 }
 
 
-def lr_factor(config: CycleGANConfig, epoch: int) -> float:
-    """Learning-rate multiplier of (0-based) `epoch`: 1 for the first `epochs`, then linear to 0 (the
-    anchor's `1 - max(0, epoch - epochs) / (decay_epochs + 1)`)."""
-    return 1.0 - max(0, epoch + 1 - config.epochs) / float(config.decay_epochs + 1)
+MODEL_NAMES = ("g_ab", "g_ba", "d_a", "d_b")
 
 
-class CycleGAN(nn.Module):
-    """The four networks: `g_ab` (rendered -> real, the one shipped as generator.pt), `g_ba`, `d_a`, `d_b`."""
+def build_models(config: CycleGANConfig) -> dict[str, nn.Module]:
+    """The four networks: "g_ab" (rendered -> real, the one exported as generator.pt), "g_ba" (real ->
+    rendered), "d_a" (is it rendered?), "d_b" (is it real?)."""
+    g, d = config.generator, config.discriminator
+    return {"g_ab": ResnetGenerator(g), "g_ba": ResnetGenerator(g), "d_a": PatchDiscriminator(d),
+            "d_b": PatchDiscriminator(d)}
 
-    def __init__(self, config: CycleGANConfig) -> None:
-        super().__init__()
+
+def _parameters(models: dict, names: tuple[str, ...]) -> list[nn.Parameter]:
+    return [p for n in names for p in models[n].parameters()]
+
+
+class CycleGANTask(Task):
+    """The alternating generator / discriminator step for the trainer loop; holds the two image pools.
+
+    The pools are the run's only state outside the checkpoint: a resumed run starts with empty pools.
+    """
+
+    def __init__(self, config: CycleGANConfig, seed: int = 0) -> None:
         self.config = config
-        self.g_ab = ResnetGenerator(config.generator)
-        self.g_ba = ResnetGenerator(config.generator)
-        self.d_a = PatchDiscriminator(config.discriminator)
-        self.d_b = PatchDiscriminator(config.discriminator)
+        self.pool_a = ImagePool(config.pool, seed=seed)
+        self.pool_b = ImagePool(config.pool, seed=seed + 1)
 
-    def generator_parameters(self) -> list[nn.Parameter]:
-        return [*self.g_ab.parameters(), *self.g_ba.parameters()]
-
-    def discriminator_parameters(self) -> list[nn.Parameter]:
-        return [*self.d_a.parameters(), *self.d_b.parameters()]
-
-
-def make_optimisers(model: CycleGAN) -> dict[str, torch.optim.Optimizer]:
-    """{"generator": Adam over both generators, "discriminator": Adam over both discriminators}."""
-    c = model.config
-    return {"generator": torch.optim.Adam(model.generator_parameters(), lr=c.lr, betas=c.betas),
-            "discriminator": torch.optim.Adam(model.discriminator_parameters(), lr=c.lr, betas=c.betas)}
-
-
-@dataclass
-class CycleGANTask:
-    """The alternating generator / discriminator step; holds the two image pools (state of the run)."""
-
-    config: CycleGANConfig
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.pool_a = ImagePool(self.config.pool, seed=self.seed)
-        self.pool_b = ImagePool(self.config.pool, seed=self.seed + 1)
+    def optimisers(self, models: dict, config: TrainConfig) -> dict[str, torch.optim.Optimizer]:
+        """{"generator": Adam over both generators, "discriminator": Adam over both discriminators},
+        at the loop's learning rate with the CycleGAN betas."""
+        b = self.config.betas
+        return {"generator": torch.optim.Adam(_parameters(models, ("g_ab", "g_ba")), lr=config.lr, betas=b),
+                "discriminator": torch.optim.Adam(_parameters(models, ("d_a", "d_b")), lr=config.lr, betas=b)}
 
     def _inputs(self, batch: dict, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         a, b = (to_gan(batch[k].to(torch.float32) / 255.0) for k in ("source", "target"))
@@ -158,16 +145,16 @@ class CycleGANTask:
             b = _random_flip(b, generator)
         return a, b
 
-    def generator_losses(self, model: CycleGAN, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
+    def generator_losses(self, models: dict, a: torch.Tensor, b: torch.Tensor) -> dict[str, torch.Tensor]:
         """The generator terms on `a` (B, 3, H, W) and `b` in [-1, 1] (and the fakes for the D step)."""
         c = self.config
-        fake_b, fake_a = model.g_ab(a), model.g_ba(b)
+        fake_b, fake_a = models["g_ab"](a), models["g_ba"](b)
         terms = {
-            "adv": generator_adversarial_loss(model.d_b(fake_b)) + generator_adversarial_loss(model.d_a(fake_a)),
-            "cycle": l1(model.g_ba(fake_b), a) + l1(model.g_ab(fake_a), b),
+            "adv": generator_adversarial_loss(models["d_b"](fake_b)) + generator_adversarial_loss(models["d_a"](fake_a)),
+            "cycle": l1(models["g_ba"](fake_b), a) + l1(models["g_ab"](fake_a), b),
         }
         if c.identity > 0:
-            terms["identity"] = l1(model.g_ab(b), b) + l1(model.g_ba(a), a)
+            terms["identity"] = l1(models["g_ab"](b), b) + l1(models["g_ba"](a), a)
         if c.structure > 0:
             terms["structure"] = structure_loss(a, fake_b)
         terms["total"] = (terms["adv"] + c.cycle * terms["cycle"] + c.identity * c.cycle * terms.get("identity", 0.0)
@@ -175,46 +162,42 @@ class CycleGANTask:
         terms["fake_a"], terms["fake_b"] = fake_a, fake_b
         return terms
 
-    def discriminator_losses(self, model: CycleGAN, a: torch.Tensor, b: torch.Tensor, fake_a: torch.Tensor,
-                             fake_b: torch.Tensor) -> torch.Tensor:
-        """LSGAN loss of both discriminators, the fakes drawn through the pools."""
-        fb, fa = self.pool_b.query(fake_b.detach()), self.pool_a.query(fake_a.detach())
-        return discriminator_loss(model.d_b(b), model.d_b(fb)) + discriminator_loss(model.d_a(a), model.d_a(fa))
+    def discriminator_loss(self, models: dict, a: torch.Tensor, b: torch.Tensor, fake_a: torch.Tensor,
+                           fake_b: torch.Tensor, pooled: bool = True) -> torch.Tensor:
+        """LSGAN loss of both discriminators on real images against (pooled) detached fakes."""
+        fb, fa = fake_b.detach(), fake_a.detach()
+        if pooled:
+            fb, fa = self.pool_b.query(fb), self.pool_a.query(fa)
+        return discriminator_loss(models["d_b"](b), models["d_b"](fb)) + discriminator_loss(models["d_a"](a), models["d_a"](fa))
 
-    def step(self, model: CycleGAN, batch: dict, optimisers: dict[str, torch.optim.Optimizer],
-             generator: torch.Generator | None = None) -> dict[str, float]:
-        """One alternating step: generators (discriminators frozen), then discriminators. Returns the
-        losses as floats ("g_total", "g_adv", "g_cycle", "g_identity", "g_structure", "d")."""
-        a, b = self._inputs(batch, generator)
-        discriminators = model.discriminator_parameters()
+    def step(self, models: dict, batch: dict, optimisers: Mapping[str, torch.optim.Optimizer],
+             ctx: StepContext) -> StepOutput:
+        """Generators first (discriminators frozen), then discriminators; logs the generator total."""
+        a, b = self._inputs(batch, ctx.generator)
+        discriminators = _parameters(models, ("d_a", "d_b"))
         for p in discriminators:
             p.requires_grad_(False)
-        terms = self.generator_losses(model, a, b)
-        optimisers["generator"].zero_grad(set_to_none=True)
-        terms["total"].backward()
-        optimisers["generator"].step()
+        with ctx.autocast():
+            terms = self.generator_losses(models, a, b)
+        ctx.update(terms["total"], optimisers["generator"])
         for p in discriminators:
             p.requires_grad_(True)
-        loss_d = self.discriminator_losses(model, a, b, terms["fake_a"], terms["fake_b"])
-        optimisers["discriminator"].zero_grad(set_to_none=True)
-        loss_d.backward()
-        optimisers["discriminator"].step()
-        out = {f"g_{k}": float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in terms.items()
-               if k not in ("fake_a", "fake_b")}
-        out["d"] = float(loss_d.detach())
-        return out
+        with ctx.autocast():
+            loss_d = self.discriminator_loss(models, a, b, terms["fake_a"], terms["fake_b"])
+        ctx.update(loss_d, optimisers["discriminator"])
+        return StepOutput(loss=terms["total"].detach(), metrics={**_floats(terms), "d": float(loss_d.detach())})
 
-    @torch.no_grad()
-    def evaluate(self, model: CycleGAN, batch: dict) -> dict[str, float]:
-        """Generator and discriminator losses on a batch without any update (validation)."""
-        a, b = self._inputs(batch, None)
-        terms = self.generator_losses(model, a, b)
-        d = discriminator_loss(model.d_b(b), model.d_b(terms["fake_b"])) + \
-            discriminator_loss(model.d_a(a), model.d_a(terms["fake_a"]))
-        out = {f"g_{k}": float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in terms.items()
-               if k not in ("fake_a", "fake_b")}
-        out["d"] = float(d)
-        return out
+    def loss(self, models: dict, batch: dict, generator: torch.Generator | None) -> StepOutput:
+        """Validation: the generator objective and the discriminators' loss, no update, no pool."""
+        a, b = self._inputs(batch, generator)
+        terms = self.generator_losses(models, a, b)
+        loss_d = self.discriminator_loss(models, a, b, terms["fake_a"], terms["fake_b"], pooled=False)
+        return StepOutput(loss=terms["total"], metrics={**_floats(terms), "d": float(loss_d.detach())})
+
+
+def _floats(terms: dict) -> dict[str, float]:
+    return {f"g_{k}": float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in terms.items()
+            if k not in ("fake_a", "fake_b", "total")}
 
 
 def _random_flip(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -278,3 +261,84 @@ def preset(name: str, **overrides) -> CycleGANConfig:
     if name not in PRESETS:
         raise InputError(f"Unknown CycleGAN preset {name!r}: use one of {', '.join(PRESETS)}.")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+# --- the run and its command ---------------------------------------------------------------------------
+
+GENERATOR_FILE = "generator.pt"
+
+
+def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str | Path,
+                   config: CycleGANConfig = PRESETS["cpu"], seed: int = 0, threads: int = 2, amp: bool = True,
+                   max_frames: int | None = None, resume: bool = False, progress: bool = True,
+                   device: str = "auto") -> dict:
+    """Train a CycleGAN from rendered `source` to real `target` frames; write `out/` and `out/generator.pt`.
+
+    Args:
+        source, target: folders of frames (`frame_files`).
+        out: the run folder (the loop's files, then generator.pt: G rendered -> real, with its size).
+        config: the task's settings (`PRESETS`).
+        seed: seed of the weights, batch order, flips and pools.
+        threads, amp, device: the loop's CPU threads, bf16 autocast and device.
+        max_frames: at most this many frames per domain, spread evenly (None = all).
+        resume: continue an interrupted run in `out`.
+    Returns:
+        A summary: frames per domain, steps, seconds, the last epoch's losses.
+    Raises:
+        InputError: missing or empty folders, bad settings, a run folder that holds another run.
+    """
+    out = Path(out)
+    a = load_frames(list(source), config.size, max_frames)
+    b = load_frames(list(target), config.size, max_frames)
+    data = UnpairedFrames(a, b)
+    if len(data) < config.batch_size:
+        raise InputError(f"CycleGAN training needs at least {config.batch_size} frames per epoch, got {len(data)}.")
+    loop = TrainConfig(epochs=config.total_epochs, batch_size=config.batch_size, lr=config.lr, weight_decay=0.0,
+                       warmup_steps=0, schedule="cosine", grad_clip=None, seed=seed, amp=amp, threads=threads,
+                       device=device)
+    torch.manual_seed(seed)
+    models = build_models(config)
+    run_config = {"task": "cyclegan", "cyclegan": config.to_dict(), "train": asdict(loop),
+                  "source": [str(s) for s in source], "target": [str(t) for t in target],
+                  "frames": {"source": len(a), "target": len(b)}, "max_frames": max_frames}
+    history = fit(models, CycleGANTask(config, seed=seed), data, None, loop, out, run_config, resume=resume,
+                  progress=progress, desc="train cyclegan")
+    summary = {"frames": run_config["frames"], "steps": len(history.step_loss), "seconds": round(history.seconds, 1),
+               "last_epoch": history.epochs[-1] if history.epochs else None}
+    save_generator(models["g_ab"], out / GENERATOR_FILE,
+                   meta={"size": config.size, "cyclegan": config.to_dict(), **summary})
+    return summary
+
+
+def add_train_cyclegan_parser(tasks) -> argparse.ArgumentParser:
+    """Register `bronchopt train cyclegan` on the train sub-command's subparsers."""
+    p = tasks.add_parser("cyclegan", help="unpaired CycleGAN from rendered frames to real video frames")
+    p.add_argument("--source", type=Path, nargs="+", required=True, metavar="DIR",
+                   help="rendered frames: dataset folder(s), a case's images/, or folders of PNGs")
+    p.add_argument("--target", type=Path, nargs="+", required=True, metavar="DIR",
+                   help="real frames: folder(s) of PNGs, or an imported sequence (its frames/)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run folder (RUN_DIR/generator.pt)")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="cpu", help="tiny (tests), cpu (default), paper")
+    p.add_argument("--epochs", type=int, help="epochs at the full rate (default by preset)")
+    p.add_argument("--decay-epochs", type=int, help="epochs of decay after them (default by preset)")
+    p.add_argument("--batch", type=int, help="image pairs per step (default by preset)")
+    p.add_argument("--structure", type=float, help="weight of the structure term (default 1)")
+    p.add_argument("--max-frames", type=int, help="at most N frames per domain, spread evenly")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights, batch order, flips, pools (default 0)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto")
+    p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
+    p.set_defaults(func=_run_train_cyclegan)
+    return p
+
+
+def _run_train_cyclegan(args: argparse.Namespace) -> None:
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be at least 1, got {args.max_frames}.")
+    config = preset(args.preset, epochs=args.epochs, decay_epochs=args.decay_epochs, batch_size=args.batch,
+                    structure=args.structure)
+    s = train_cyclegan(args.source, args.target, args.out, config, seed=args.seed, threads=args.threads,
+                       amp=not args.no_amp, max_frames=args.max_frames, resume=args.resume, device=args.device)
+    print(f"cyclegan {args.out}: {s['frames']['source']} source and {s['frames']['target']} target frames, "
+          f"{s['steps']} steps in {s['seconds'] / 60:.1f} min -> {args.out / GENERATOR_FILE}")

@@ -1,5 +1,7 @@
 """CycleGAN task: presets, the alternating step updates both sides, data folders, translation."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -16,8 +18,16 @@ def one_thread():
 from bronchopt.errors import InputError
 from bronchopt.images import read_rgb_array, write_rgb_png
 from bronchopt.models.cyclegan import save_generator
-from bronchopt.train.cyclegan import (PRESETS, CycleGAN, CycleGANTask, UnpairedFrames, frame_files, load_frames,
-                                      lr_factor, make_optimisers, preset)
+from bronchopt.config import from_dict
+from bronchopt.train.cyclegan import (PRESETS, CycleGANConfig, CycleGANTask, UnpairedFrames, build_models,
+                                      frame_files, load_frames, preset)
+from bronchopt.train.loop import StepContext, TrainConfig
+
+CTX_CONFIG = TrainConfig(amp=False, grad_clip=None)
+
+
+def _ctx(seed: int = 0) -> StepContext:
+    return StepContext(CTX_CONFIG, torch.device("cpu"), torch.Generator().manual_seed(seed))
 
 
 def _folder(path, n: int, colour, size: int = 40):
@@ -33,12 +43,12 @@ def _folder(path, n: int, colour, size: int = 40):
     return path
 
 
-def test_presets_and_schedule():
+def test_presets():
     assert PRESETS["paper"].generator.blocks == 6 and PRESETS["paper"].size == 128
     assert PRESETS["paper"].generator.ngf == 64 and PRESETS["paper"].pool == 50
-    c = PRESETS["paper"]
-    assert lr_factor(c, 0) == 1 and lr_factor(c, 99) == 1 and 0 < lr_factor(c, 150) < 1
-    assert lr_factor(c, 199) == pytest.approx(1 / 101)
+    assert PRESETS["paper"].total_epochs == 200
+    for c in PRESETS.values():
+        assert from_dict(CycleGANConfig, c.to_dict()) == c
     with pytest.raises(InputError):
         preset("huge")
     with pytest.raises(InputError):
@@ -52,19 +62,20 @@ def test_one_step_updates_generators_and_discriminators(tmp_path):
     tgt = load_frames([_folder(tmp_path / "b", 3, (90, 90, 200))], cfg.size)
     data = UnpairedFrames(src, tgt)
     assert len(data) == 4 and data[3]["target"].shape == (3, 32, 32) and data[3]["target"].dtype == torch.uint8
-    model = CycleGAN(cfg)
-    opt = make_optimisers(model)
+    models = build_models(cfg)
     task = CycleGANTask(cfg)
+    opt = task.optimisers(models, TrainConfig(lr=cfg.lr))
     batch = torch.utils.data.default_collate([data[0], data[1]])
-    before = {k: v.clone() for k, v in model.state_dict().items()}
-    out = task.step(model, batch, opt, torch.Generator().manual_seed(0))
-    assert set(out) == {"g_adv", "g_cycle", "g_identity", "g_structure", "g_total", "d"}
-    assert all(np.isfinite(v) for v in out.values())
-    for name in ("g_ab", "g_ba", "d_a", "d_b"):
-        moved = [not torch.equal(v, before[k]) for k, v in model.state_dict().items() if k.startswith(name)]
-        assert any(moved), name
-    assert all(p.requires_grad for p in model.parameters())  # the discriminators are unfrozen again
+    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in models.items()}
+    out = task.step(models, batch, opt, _ctx())
+    assert set(out.metrics) == {"g_adv", "g_cycle", "g_identity", "g_structure", "d"}
+    assert np.isfinite(float(out.loss)) and all(np.isfinite(v) for v in out.metrics.values())
+    for name, m in models.items():
+        assert any(not torch.equal(p, q) for p, q in zip(m.parameters(), before[name])), name
+        assert all(p.requires_grad for p in m.parameters())  # the discriminators are unfrozen again
     assert len(task.pool_b.images) == 2
+    val = task.loss(models, batch, None)
+    assert val.loss.shape == () and "d" in val.metrics
 
 
 def test_tiny_preset_learns_the_colour_mapping(tmp_path):
@@ -73,15 +84,15 @@ def test_tiny_preset_learns_the_colour_mapping(tmp_path):
     cfg = preset("tiny", structure=1.0)
     src = load_frames([_folder(tmp_path / "a", 6, (200, 80, 60))], cfg.size)
     tgt = load_frames([_folder(tmp_path / "b", 6, (60, 90, 200))], cfg.size)
-    model, task = CycleGAN(cfg), CycleGANTask(cfg)
-    opt = make_optimisers(model)
-    g = torch.Generator().manual_seed(0)
+    models, task = build_models(cfg), CycleGANTask(cfg)
+    opt = task.optimisers(models, TrainConfig(lr=cfg.lr))
+    ctx = _ctx()
     data = UnpairedFrames(src, tgt)
-    for step in range(40):
-        idx = torch.randperm(len(data), generator=g)[:2].tolist()
-        task.step(model, torch.utils.data.default_collate([data[i] for i in idx]), opt, g)
+    for step in range(30):
+        idx = torch.randperm(len(data), generator=ctx.generator)[:2].tolist()
+        task.step(models, torch.utils.data.default_collate([data[i] for i in idx]), opt, ctx)
     with torch.no_grad():
-        fake = (model.g_ab(src.float() / 127.5 - 1) + 1) / 2
+        fake = (models["g_ab"](src.float() / 127.5 - 1) + 1) / 2
     blue_minus_red = (fake[:, 2] - fake[:, 0]).mean()
     assert blue_minus_red > 0.0  # the source is red (-0.55 in these units), the target blue (+0.55)
 
@@ -106,8 +117,7 @@ def test_translate_command(tmp_path, capsys):
 
     torch.manual_seed(0)
     cfg = PRESETS["tiny"]
-    model = CycleGAN(cfg)
-    save_generator(model.g_ab, tmp_path / "generator.pt", meta={"size": cfg.size})
+    save_generator(build_models(cfg)["g_ab"], tmp_path / "generator.pt", meta={"size": cfg.size})
     frames = _folder(tmp_path / "in", 3, (150, 60, 50), size=40)
     assert main(["translate", str(tmp_path / "generator.pt"), str(frames), str(tmp_path / "out")]) == 0
     assert "translated 3 frame(s)" in capsys.readouterr().out
@@ -118,3 +128,24 @@ def test_translate_command(tmp_path, capsys):
     assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
     with pytest.raises(InputError):
         translate_folder(tmp_path / "generator.pt", frames, frames)
+
+
+def test_train_cyclegan_tiny_end_to_end(tmp_path, capsys):
+    """`bronchopt train cyclegan --preset tiny` through the one trainer loop, then translate with its generator."""
+    from bronchopt.cli import main
+
+    src = _folder(tmp_path / "render", 4, (200, 80, 60))
+    tgt = _folder(tmp_path / "real", 4, (60, 90, 200))
+    run = tmp_path / "run"
+    argv = ["train", "cyclegan", "--source", str(src), "--target", str(tgt), "--out", str(run), "--preset", "tiny",
+            "--threads", "1", "--no-amp"]
+    assert main(argv) == 0
+    assert "generator.pt" in capsys.readouterr().out
+    for name in ("generator.pt", "checkpoint.pt", "history.json", "config.json"):
+        assert (run / name).is_file(), name
+    history = json.loads((run / "history.json").read_text())
+    assert len(history["epochs"]) == PRESETS["tiny"].total_epochs and "train_d" in history["epochs"][0]
+    assert main(["translate", str(run / "generator.pt"), str(src), str(tmp_path / "out")]) == 0
+    assert len(list((tmp_path / "out").glob("*.png"))) == 4
+    assert main(["train", "cyclegan", "--source", str(tmp_path / "none"), "--target", str(tgt), "--out",
+                 str(tmp_path / "r2"), "--preset", "tiny"]) == 2
