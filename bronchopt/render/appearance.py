@@ -13,6 +13,11 @@ albedo comes from fractal value noise evaluated at the WORLD hit point, so a sur
 colour in every view; its lattice is drawn from `AppearanceConfig.texture_seed` (an anatomy property),
 while `shade(seed=...)` only draws the sensor noise (a per-frame property). Misses are black (before
 noise).
+
+`RandomizedShader` draws a different look per frame from the family in `looks.py` (lights, albedo
+fields fixed to the anatomy, BRDF, exposure, tone, the sensor effects of `sensor.py`); `make_shader`
+gives a dataset's shader by name ("default", "randomized", or a `FILE.py:NAME` factory such as the
+held-out looks of `benchmarks/looks.py`), optionally followed by a CycleGAN generator (`style.py`).
 """
 
 from __future__ import annotations

@@ -121,9 +121,10 @@ def _stage(log: dict, name: str, export: Path, run, progress_print) -> None:
 
 def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"], threads: int = 2,
               workers: int = 2, dinov3: str | Path | None = None, ship: bool = False, progress: bool = True,
-              log=print) -> dict:
+              log=print, appearance: str = "default") -> dict:
     """Make the phantom data and train every network into `out` (see the module docstring).
 
+    `appearance` is the datasets' look (`make-dataset --appearance`: "default" or "randomized").
     Returns train_all.json's content. Raises InputError on bad settings.
     """
     from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
@@ -150,6 +151,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     summary_path = out / "train_all.json"
     summary = _read_summary(summary_path) or {"format": "bronchopt-train-all/1", "stages": {}}
     summary["preset"] = asdict(preset)
+    summary["appearance"] = appearance
     stages = summary["stages"]
     camera = DEFAULT_CAMERA.resized(preset.image_size, preset.image_size)
     phantom_config = PhantomConfig() if preset.generations is None else PhantomConfig(generations=preset.generations)
@@ -170,7 +172,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
                 last = i == len(preset.seeds) - 1
                 make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
                              pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
-                             resume=ds.exists(), progress=progress)
+                             resume=ds.exists(), progress=progress, look=appearance)
 
     on_main(build_data)
     train_data, val_data = data[:-1], data[-1:]
@@ -267,6 +269,8 @@ def add_train_all_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--dinov3", type=Path, metavar="FILE",
                    help="official DINOv3 ViT-S/16 checkpoint to start the encoder from (preset paper)")
     p.add_argument("--ship", action="store_true", help="also copy the weights into bronchopt/weights/")
+    p.add_argument("--appearance", choices=("default", "randomized"), default="default",
+                   help="look of the training renders (make-dataset --appearance; default: default)")
     p.set_defaults(func=run_train_all)
     return p
 
@@ -277,7 +281,7 @@ def run_train_all(args: argparse.Namespace) -> None:
     from bronchopt.train.loop import distributed
 
     s = train_all(args.out, TRAIN_ALL_PRESETS[args.preset], threads=args.threads, workers=args.workers,
-                  dinov3=args.dinov3, ship=args.ship)
+                  dinov3=args.dinov3, ship=args.ship, appearance=args.appearance)
     if distributed()[0] != 0:
         return
     mb = s["weights_bytes"] / 2 ** 20

@@ -58,3 +58,19 @@ def test_bad_appearance_or_style_is_one_sentence(case, tmp_path):
     with pytest.raises(InputError):
         make_dataset([case], tmp_path / "y", style=tmp_path / "missing.pt", **SETTINGS)
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_style_translates_every_frame(case, tmp_path):
+    import torch
+
+    from bronchopt.dataset.writer import make_dataset
+    from bronchopt.models.cyclegan import GeneratorConfig, ResnetGenerator, save_generator
+
+    torch.manual_seed(0)
+    save_generator(ResnetGenerator(GeneratorConfig(ngf=4, blocks=1)), tmp_path / "g.pt", meta={"size": 32})
+    settings = {**SETTINGS, "mode": "benchmark", "pairs_per_case": 3}
+    plain = make_dataset([case], tmp_path / "plain", workers=1, **settings)
+    styled = make_dataset([case], tmp_path / "styled", workers=1, style=tmp_path / "g.pt", **settings)
+    assert "style" not in plain["generator"] and styled["generator"]["style"] == str(tmp_path / "g.pt")
+    a, b = _images(tmp_path / "plain"), _images(tmp_path / "styled")
+    assert a.keys() == b.keys() and all(not np.array_equal(a[k], b[k]) for k in a)
