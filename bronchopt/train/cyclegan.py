@@ -269,7 +269,7 @@ GENERATOR_FILE = "generator.pt"
 
 
 def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str | Path,
-                   config: CycleGANConfig = PRESETS["cpu"], seed: int = 0, threads: int = 1, amp: bool = True,
+                   config: CycleGANConfig = PRESETS["cpu"], seed: int = 0, threads: int = 2, amp: bool = True,
                    max_frames: int | None = None, resume: bool = False, progress: bool = True,
                    device: str = "auto") -> dict:
     """Train a CycleGAN from rendered `source` to real `target` frames; write `out/` and `out/generator.pt`.
@@ -325,7 +325,7 @@ def add_train_cyclegan_parser(tasks) -> argparse.ArgumentParser:
     p.add_argument("--structure", type=float, help="weight of the structure term (default 1)")
     p.add_argument("--max-frames", type=int, help="at most N frames per domain, spread evenly")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, batch order, flips, pools (default 0)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2; 1 is faster on a loaded machine)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto")
     p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
