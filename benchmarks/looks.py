@@ -15,8 +15,9 @@ and mask of `render/sensor.py`), and their parameters lie outside the randomised
   waves (not fBm); glossy Phong highlights about the mirror direction with a Schlick Fresnel term;
   mean-metered automatic exposure; Reinhard tone mapping and the sRGB transfer curve (not a power
   gamma); a 1 px blur and signal-dependent noise. The look of the issue's "another look".
-- `fiberscope`: a fibre-bundle scope: one warm light off the axis (with a little ambient light), a hexagonal fibre pattern, half
-  resolution, strong blur, a tight circular field of view, a high-contrast log tone curve.
+- `fiberscope`: a fibre-bundle scope: one warm light off the axis (with a little ambient light), a
+  hexagonal fibre pattern, half resolution, strong blur, a tight circular field of view, a
+  high-contrast log tone curve.
 
 Every look is a function of (mesh, texture seed, pose, noise seed) only: `look_seed` is ignored, as a
 held-out look is one fixed style.
@@ -125,7 +126,8 @@ class FiberscopeShader:
         to_light = torch.tensor(self.light_mm) - points
         r2 = (to_light * to_light).sum(-1).clamp_min(1e-6)
         n_l = (normals * to_light * r2.rsqrt()[..., None]).sum(-1).clamp_min(0.0)
-        radiance = (60.0 / (r2 + 4.0) * (0.15 + n_l))[..., None] * albedo * torch.tensor(self.light_rgb) * valid[..., None]
+        light = torch.tensor(self.light_rgb)
+        radiance = (60.0 / (r2 + 4.0) * (0.15 + n_l))[..., None] * albedo * light * valid[..., None]
         q = torch.quantile(radiance.amax(-1)[valid], 0.9) if valid.any() else torch.tensor(1.0)
         x = (radiance / q.clamp_min(1e-9)).clamp(0, 4)
         image = (torch.log1p(4.0 * x) / math.log(5.0)).clamp(0, 1).permute(0, 3, 1, 2)

@@ -96,12 +96,13 @@ class CycleGANConfig:
 
 
 PRESETS: dict[str, CycleGANConfig] = {
-    "tiny": CycleGANConfig(size=32, generator=GeneratorConfig(ngf=8, blocks=1), discriminator=DiscriminatorConfig(ndf=8),
-                           pool=4, epochs=1, decay_epochs=1, batch_size=2),
-    "cpu": CycleGANConfig(size=128, generator=GeneratorConfig(ngf=16, blocks=6), discriminator=DiscriminatorConfig(ndf=32),
-                          pool=50, epochs=2, decay_epochs=1, batch_size=4),
-    "paper": CycleGANConfig(size=128, generator=GeneratorConfig(ngf=64, blocks=6), discriminator=DiscriminatorConfig(ndf=64),
-                            pool=50, epochs=100, decay_epochs=100, batch_size=1),
+    "tiny": CycleGANConfig(size=32, generator=GeneratorConfig(ngf=8, blocks=1),
+                           discriminator=DiscriminatorConfig(ndf=8), pool=4, epochs=1, decay_epochs=1, batch_size=2),
+    "cpu": CycleGANConfig(size=128, generator=GeneratorConfig(ngf=16, blocks=6),
+                          discriminator=DiscriminatorConfig(ndf=32), pool=50, epochs=2, decay_epochs=1, batch_size=4),
+    "paper": CycleGANConfig(size=128, generator=GeneratorConfig(ngf=64, blocks=6),
+                            discriminator=DiscriminatorConfig(ndf=64), pool=50, epochs=100, decay_epochs=100,
+                            batch_size=1),
 }
 
 
@@ -150,7 +151,8 @@ class CycleGANTask(Task):
         c = self.config
         fake_b, fake_a = models["g_ab"](a), models["g_ba"](b)
         terms = {
-            "adv": generator_adversarial_loss(models["d_b"](fake_b)) + generator_adversarial_loss(models["d_a"](fake_a)),
+            "adv": (generator_adversarial_loss(models["d_b"](fake_b))
+                    + generator_adversarial_loss(models["d_a"](fake_a))),
             "cycle": l1(models["g_ba"](fake_b), a) + l1(models["g_ab"](fake_a), b),
         }
         if c.identity > 0:
@@ -168,7 +170,8 @@ class CycleGANTask(Task):
         fb, fa = fake_b.detach(), fake_a.detach()
         if pooled:
             fb, fa = self.pool_b.query(fb), self.pool_a.query(fa)
-        return discriminator_loss(models["d_b"](b), models["d_b"](fb)) + discriminator_loss(models["d_a"](a), models["d_a"](fa))
+        return (discriminator_loss(models["d_b"](b), models["d_b"](fb))
+                + discriminator_loss(models["d_a"](a), models["d_a"](fa)))
 
     def step(self, models: dict, batch: dict, optimisers: Mapping[str, torch.optim.Optimizer],
              ctx: StepContext) -> StepOutput:
@@ -325,7 +328,8 @@ def add_train_cyclegan_parser(tasks) -> argparse.ArgumentParser:
     p.add_argument("--structure", type=float, help="weight of the structure term (default 1)")
     p.add_argument("--max-frames", type=int, help="at most N frames per domain, spread evenly")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, batch order, flips, pools (default 0)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2; 1 is faster on a loaded machine)")
+    p.add_argument("--threads", type=int, default=2,
+                   help="torch CPU threads (default 2; 1 is faster on a loaded machine)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto")
     p.add_argument("--no-amp", action="store_true", help="train in float32 (default: bfloat16 autocast)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its checkpoint")
