@@ -130,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     from bronchopt.sequence.cli import add_sequence_parsers
 
     add_sequence_parsers(sub)
+    from bronchopt.render.style import add_translate_parser
+
+    add_translate_parser(sub)
 
     p = sub.add_parser("evaluate", help="run a registration method on a dataset and score it (or --compare results)")
     p.add_argument("dataset", type=Path, nargs="?", help="dataset folder written by make-dataset")

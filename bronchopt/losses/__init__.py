@@ -5,5 +5,6 @@
 - `sdf`: the refiner's SDF barrier;
 - `pose`: the pose networks' loss (direction, rotation, magnitude, render term, sequence weights);
 - `infonce`: the encoder's contrastive loss;
-- `depth`: the depth network's scale-invariant loss.
+- `depth`: the depth network's scale-invariant loss;
+- `gan`: the CycleGAN losses (LSGAN, cycle, identity, the structure term).
 """
