@@ -110,7 +110,13 @@ def register_method(name: str, factory: MethodFactory) -> None:
     _REGISTERED[name] = factory
 
 
+def builtin_methods() -> list[str]:
+    """The names of the methods that ship with bronchopt."""
+    return sorted(_BUILTIN)
+
+
 def available_methods() -> list[str]:
+    """The built-in names and those added with `register_method`."""
     return sorted(set(_BUILTIN) | set(_REGISTERED))
 
 

@@ -101,9 +101,9 @@ def test_diffrend_with_the_true_depth_is_judged_by_the_verifier(small_case, rend
 def test_every_builtin_method_describes_itself():
     import json
 
-    from bronchopt.register.base import available_methods, make_method
+    from bronchopt.register.base import builtin_methods, make_method
 
-    for name in available_methods():
+    for name in builtin_methods():
         d = make_method(name).describe()
         assert set(d) == {"config", "weights"}
         json.dumps(d)  # JSON-serialisable provenance
