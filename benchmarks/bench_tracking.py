@@ -104,8 +104,8 @@ def main() -> None:
                 if md.is_file():  # the `track` report of the default run, kept beside tracking.txt
                     name = "tracking_atm_seed5" + ("_div3" if div else "") + ".md"
                     (args.out.parent / name).write_text(md.read_text().replace(str(tmp), "<tmp>"))
-                lines.append(f"| ATM_001 seed 5 divergence {div:g} / track-refiner / default ({TrackingConfig().smoothing}) | "
-                             f"{k['ate_mm']['rmse']:.2f} | "
+                label = f"ATM_001 seed 5 divergence {div:g} / track-refiner / default ({TrackingConfig().smoothing})"
+                lines.append(f"| {label} | {k['ate_mm']['rmse']:.2f} | "
                              f"{c['ate_mm']['rmse']:.2f} | {c['ate_mm']['max']:.2f} | {c['rot_rad']['mean']:.3f} | "
                              f"{c['rpe']['trans_rmse_mm']:.2f} | {100 * c['acc_2mm_0.1rad']:.1f} | "
                              f"{100 * c['in_lumen']:.1f} | {100 * c['branch_rate']:.1f} | {s['timing']['fps']:.1f} | "
