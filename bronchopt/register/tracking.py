@@ -49,8 +49,12 @@ DEFAULT_METHOD = "track-refiner"
 class TrackingConfig:
     """Settings of the track loop (module docstring). Chosen on phantom sequences only."""
 
-    min_confidence: float = 0.5
-    """a result with confidence below this keeps the prior (NaN confidence is accepted)."""
+    min_confidence: float = 0.05
+    """a result with confidence below this keeps the prior (NaN confidence is accepted). The verifier's
+    confidence is 0 when it keeps the prior and `1 - exp(-gain / noise)` otherwise; on the phantom
+    sequences (ph100, seeds 1 and 7; `benchmarks/results/track_confidence.txt`) 0, 0.05, 0.1 and 0.2
+    gave a mean ATE of 1.10, 1.08, 1.11 and 2.21 mm (0.5, chosen before the verifier reported a
+    confidence, rejected 60-76 % of frames: 2.8 mm)."""
     reanchor_after: int = 5
     """this many rejected frames in a row re-anchor the next frame to the tracker."""
     max_step_mm: float = 3.0
