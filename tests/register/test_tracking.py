@@ -76,7 +76,7 @@ def test_first_frame_from_the_tracker_then_the_prior(small_case, camera):
 
 
 def test_low_confidence_keeps_the_prior_and_reanchors(small_case, camera):
-    m = _Shift(shift=0.5, confidence=0.1)
+    m = _Shift(shift=0.5, confidence=0.01)  # below the default min_confidence
     E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4))
     assert not any(r.accepted for r in recs) and all(r.reason == "low confidence" for r in recs)
     assert [k for k, r in enumerate(recs) if r.anchored] == [0, 4, 8]
