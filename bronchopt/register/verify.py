@@ -15,8 +15,10 @@ paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 
 Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
 always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
-replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence (`has_evidence`: not blank, black or saturated) and
-it scores at least `min_gain` below it. Its confidence is `1 - exp(-gain / noise)` (0 when
+replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence (`has_evidence`: not blank, black or saturated),
+the best score is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
+well, the depth estimate is unreliable and the score's ranking is no evidence), and it scores at least
+`min_gain` below the incumbent. Its confidence is `1 - exp(-gain / noise)` (0 when
 `T_init` is kept): how much better than `T_init` the result scores relative to the score's noise.
 """
 
@@ -48,6 +50,13 @@ class VerifierConfig:
     """display gamma of the frames (the shading term linearises the image with it)."""
     min_gain: float = 0.0
     """a candidate replaces `T_init` only if it scores at least this much lower (score units)."""
+    max_score: float = 0.005
+    """the evidence gate: the best candidate replaces the incumbent only if it scores at most this
+    (score units); a frame whose depth fits no candidate better carries no evidence (inf: off).
+    Chosen on phantoms only (`benchmarks/bench_gate.py`, BENCHMARKS.md "Evidence gate"): deep phantoms
+    206-207, `make-dataset --mode benchmark --seed 0`, default and randomised looks, diffrend-best; the
+    plateau 0.004-0.005 cut the share made worse from 49 % to 0.8 % (randomised) and 8.3 % to 5.8 %
+    (default) for 1.6 / 2.5 points of the precise share; confirmed on `--seed 1` (57 -> 4.2 %, 8.3 -> 4.2 %)."""
     noise: float = 0.01
     """score scale of the confidence `1 - exp(-gain / noise)`."""
     blank_std: float = 2.0
@@ -60,6 +69,8 @@ class VerifierConfig:
             raise ValueError("size must be >= 8 px")
         if min(self.prior_rot, self.prior_trans, self.shading, self.min_gain) < 0 or self.noise <= 0:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
+        if not self.max_score > 0:
+            raise ValueError("max_score must be > 0 (inf: off)")
 
 
 @dataclass(frozen=True)
@@ -150,8 +161,8 @@ class Verifier:
 
     def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera) -> Decision:
         """Choose among `candidates (N, 4, 4)`, the first of which is the incumbent (`T_init`, or the
-        current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`
-        and the frame has evidence; else the incumbent. The confidence is relative to the incumbent."""
+        current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`,
+        is at most `max_score` and the frame has evidence; else the incumbent. The confidence is relative to the incumbent."""
         C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
         if not self.has_evidence(evidence):
             return Decision(0, C[0].copy(), np.full(len(C), np.nan), 0.0)
@@ -160,7 +171,7 @@ class Verifier:
         gain = float(scores[0] - scores[best]) if np.isfinite(scores[best]) else 0.0
         if not np.isfinite(scores[0]):
             gain = np.inf if np.isfinite(scores[best]) else 0.0
-        if best == 0 or gain < self.config.min_gain:
+        if best == 0 or gain < self.config.min_gain or not scores[best] <= self.config.max_score:
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
 

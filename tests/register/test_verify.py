@@ -56,6 +56,30 @@ def test_decide_keeps_the_incumbent_unless_a_candidate_scores_lower(small_case, 
     assert strict.decide(np.stack([wrong[0], T_gt]), Evidence(d, wrong[0]), camera).index == 0
 
 
+def test_a_depth_that_fits_no_candidate_keeps_T_init_and_a_good_one_still_moves(small_case, renderer, camera,
+                                                                               verifier):
+    T_gt = centerline_poses(small_case, n=1, seed=35)[0]
+    wrong = _perturbed(T_gt, 4, seed=6)
+    C = np.concatenate([wrong[:1], T_gt[None], wrong[1:]])
+    # an estimate that is noise (no relation to the anatomy): some candidate still scores lowest, but
+    # none fits well, so the gate keeps T_init with no confidence
+    noise = np.exp(np.random.default_rng(2).normal(0.0, 1.0, (camera.height, camera.width)))
+    bad = Evidence(noise, wrong[0])
+    scores = verifier.score(C, bad, camera)
+    assert scores.min() < scores[0] and scores.min() > verifier.config.max_score
+    stay = verifier.decide(C, bad, camera)
+    assert stay.index == 0 and stay.confidence == 0.0
+    np.testing.assert_array_equal(stay.pose, wrong[0])
+    # the true depth fits the true pose: the gate lets it move, with confidence
+    move = verifier.decide(C, Evidence(true_depth(renderer, T_gt, camera), wrong[0]), camera)
+    assert move.index == 1 and move.confidence > 0.5
+    # the gate off: the noise estimate moves the pose
+    ungated = Verifier(verifier.scene, config=VerifierConfig(max_score=np.inf))
+    assert ungated.decide(C, bad, camera).index != 0
+    with pytest.raises(ValueError):
+        VerifierConfig(max_score=0.0)
+
+
 def test_frames_without_evidence_are_recognised(verifier):
     d = np.ones((20, 20))
     rng = np.random.default_rng(0)
