@@ -15,8 +15,8 @@ paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 
 Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
 always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
-replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence (`has_evidence`: not blank, black or saturated),
-the best score is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
+replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence
+(`has_evidence`: not blank, black or saturated), the best score is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
 well, the depth estimate is unreliable and the score's ranking is no evidence), and it scores at least
 `min_gain` below the incumbent. Its confidence is `1 - exp(-gain / noise)` (0 when
 `T_init` is kept): how much better than `T_init` the result scores relative to the score's noise.
@@ -162,7 +162,8 @@ class Verifier:
     def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera) -> Decision:
         """Choose among `candidates (N, 4, 4)`, the first of which is the incumbent (`T_init`, or the
         current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`,
-        is at most `max_score` and the frame has evidence; else the incumbent. The confidence is relative to the incumbent."""
+        is at most `max_score` and the frame has evidence; else the incumbent. The confidence is
+        relative to the incumbent."""
         C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
         if not self.has_evidence(evidence):
             return Decision(0, C[0].copy(), np.full(len(C), np.nan), 0.0)
