@@ -16,10 +16,10 @@ paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
 always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
 replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence
-(`has_evidence`: not blank, black or saturated), the best score is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
-well, the depth estimate is unreliable and the score's ranking is no evidence), and it scores at least
-`min_gain` below the incumbent. Its confidence is `1 - exp(-gain / noise)` (0 when
-`T_init` is kept): how much better than `T_init` the result scores relative to the score's noise.
+(`has_evidence`: not blank, black or saturated), the best score is at most `max_score` (the evidence
+gate: when the frame's depth fits no candidate well, the depth estimate is unreliable and the score's
+ranking is no evidence), and it scores at least `min_gain` below the incumbent. Its confidence is
+`1 - exp(-gain / noise)` (0 when `T_init` is kept): how much better than `T_init` the result scores relative to the score's noise.
 """
 
 from __future__ import annotations
