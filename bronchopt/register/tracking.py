@@ -49,12 +49,15 @@ DEFAULT_METHOD = "track-refiner"
 class TrackingConfig:
     """Settings of the track loop (module docstring). Chosen on phantom sequences only."""
 
-    min_confidence: float = 0.05
+    min_confidence: float = 0.1
     """a result with confidence below this keeps the prior (NaN confidence is accepted). The verifier's
-    confidence is 0 when it keeps the prior and `1 - exp(-gain / noise)` otherwise; on the phantom
-    sequences (ph100, seeds 1 and 7; `benchmarks/results/track_confidence.txt`) 0, 0.05, 0.1 and 0.2
-    gave a mean ATE of 1.10, 1.08, 1.11 and 2.21 mm (0.5, chosen before the verifier reported a
-    confidence, rejected 60-76 % of frames: 2.8 mm)."""
+    confidence is 0 when it keeps the prior and `1 - exp(-gain / noise)` otherwise. Chosen on three
+    phantom sequences (ph100 seeds 1 and 7 at 15 fps, the demo's phantom 0 at 10 fps;
+    `benchmarks/results/track_confidence.txt`) by the rule "never worse than the tracker on any of them,
+    then the lowest mean ATE": 0.05 gave 1.10 / 1.05 / 4.52 mm (the demo worse than its 4.09 mm
+    tracker), 0.1 gave 1.15 / 1.07 / 2.50, 0.2 gave 3.29 / 1.13 / 2.55, 0.5 (chosen before the verifier
+    reported a confidence) 3.17 / 2.46 / 2.62 (ph100 before the verifier's evidence gate, the demo with
+    it; the final figures with both are in BENCHMARKS.md)."""
     reanchor_after: int = 5
     """this many rejected frames in a row re-anchor the next frame to the tracker."""
     max_step_mm: float = 3.0
