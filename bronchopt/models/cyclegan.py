@@ -173,6 +173,15 @@ class ImagePool:
                 out.append(image)
         return torch.stack(out)
 
+    def state_dict(self) -> dict:
+        """The stored images (K, 3, H, W) and the random state, so a resumed run draws the same."""
+        images = torch.stack(self.images) if self.images else torch.zeros(0)
+        return {"images": images, "rng": self._rng.getstate()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.images = [im.clone() for im in state["images"]] if state["images"].numel() else []
+        self._rng.setstate(state["rng"])
+
 
 def to_gan(images: torch.Tensor) -> torch.Tensor:
     """[0, 1] -> the networks' [-1, 1]."""

@@ -16,8 +16,8 @@ optimisers: first the generators G: A -> B and F: B -> A with the discriminators
 real images against fakes drawn from an `ImagePool` of past generator outputs. Adam (lr 2e-4,
 betas 0.5/0.999) for both, through the one trainer loop (`train/loop.py`: two optimisers, one
 alternating `step`). The anchor keeps the rate for `epochs` and then decays it linearly to zero over
-`decay_epochs`; the loop offers cosine or constant schedules, so the run uses the cosine one over
-`epochs + decay_epochs` (no warm-up).
+`decay_epochs`; the run uses the loop's "linear" schedule over `epochs + decay_epochs` in the same way
+(no warm-up).
 
 Presets (`PRESETS`): `tiny` for tests (32 px, ngf 8, 1 block), `cpu` (128 px, 6 blocks, ngf 16 /
 ndf 32, batch 4: a 2,000 + 2,000 frame run within the hour on 2 cores, see BENCHMARKS.md), and
@@ -59,7 +59,7 @@ class CycleGANConfig:
         betas: Adam betas.
         epochs: epochs at the full learning rate (the anchor's n_epochs).
         decay_epochs: epochs of decay after them (the anchor's n_epochs_decay); the run lasts
-            `epochs + decay_epochs` under the loop's cosine schedule.
+            `epochs + decay_epochs`: the rate is held, then decays linearly towards zero.
         batch_size: image pairs per step.
         flip: random horizontal flips of both domains.
     """
@@ -122,10 +122,8 @@ def _parameters(models: dict, names: tuple[str, ...]) -> list[nn.Parameter]:
 
 
 class CycleGANTask(Task):
-    """The alternating generator / discriminator step for the trainer loop; holds the two image pools.
-
-    The pools are the run's only state outside the checkpoint: a resumed run starts with empty pools.
-    """
+    """The alternating generator / discriminator step for the trainer loop; holds the two image pools
+    (saved in the checkpoint through `state_dict`, so a resumed run continues with the same pools)."""
 
     def __init__(self, config: CycleGANConfig, seed: int = 0) -> None:
         self.config = config
@@ -138,6 +136,13 @@ class CycleGANTask(Task):
         b = self.config.betas
         return {"generator": torch.optim.Adam(_parameters(models, ("g_ab", "g_ba")), lr=config.lr, betas=b),
                 "discriminator": torch.optim.Adam(_parameters(models, ("d_a", "d_b")), lr=config.lr, betas=b)}
+
+    def state_dict(self) -> dict:
+        return {"pool_a": self.pool_a.state_dict(), "pool_b": self.pool_b.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pool_a.load_state_dict(state["pool_a"])
+        self.pool_b.load_state_dict(state["pool_b"])
 
     def _inputs(self, batch: dict, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         a, b = (to_gan(batch[k].to(torch.float32) / 255.0) for k in ("source", "target"))
@@ -297,8 +302,8 @@ def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str 
     if len(data) < config.batch_size:
         raise InputError(f"CycleGAN training needs at least {config.batch_size} frames per epoch, got {len(data)}.")
     loop = TrainConfig(epochs=config.total_epochs, batch_size=config.batch_size, lr=config.lr, weight_decay=0.0,
-                       warmup_steps=0, schedule="cosine", grad_clip=None, seed=seed, amp=amp, threads=threads,
-                       device=device)
+                       warmup_steps=0, schedule="linear", decay_from=config.epochs / config.total_epochs,
+                       grad_clip=None, seed=seed, amp=amp, threads=threads, device=device)
     torch.manual_seed(seed)
     models = build_models(config)
     run_config = {"task": "cyclegan", "cyclegan": config.to_dict(), "train": asdict(loop),

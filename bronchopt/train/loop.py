@@ -1,8 +1,8 @@
 """The one trainer loop: every network (depth, encoder, pose, baselines, GANs) is trained by `fit`.
 
 A task module supplies the model(s), the datasets and a `Task`; the loop owns the rest: batching,
-optimisers (AdamW by default) and their learning-rate schedule (linear warm-up, then cosine or
-constant), bf16 autocast, gradient clipping, validation, checkpoints, the loss curves, the
+optimisers (AdamW by default) and their learning-rate schedule (linear warm-up, then cosine,
+constant or linear decay), bf16 autocast, gradient clipping, validation, checkpoints, the loss curves, the
 provenance record and the progress bar. Run folder:
 
     <run>/config.json      the resolved configuration (written by the caller through `fit(config=...)`)
@@ -112,7 +112,10 @@ class TrainConfig:
         lr: peak learning rate of AdamW.
         weight_decay: AdamW's decoupled weight decay.
         warmup_steps: linear warm-up from lr/100 to lr over this many steps.
-        schedule: "cosine" (to lr/100 at the last step) or "constant" after the warm-up.
+        schedule: after the warm-up, "cosine" (to lr/100 at the last step), "constant", or "linear":
+            constant until `decay_from` of the steps, then linearly towards zero (the CycleGAN anchors'
+            rule: keep the rate for n_epochs, then decay it over n_epochs_decay).
+        decay_from: where the "linear" schedule starts to decay, as a share of all steps (0-1).
         grad_clip: clip the gradient's global norm to this value; None = no clipping.
         seed: seed of the initial weights (set by the task), the batch order and the augmentation.
         amp: bfloat16 autocast for the forward pass (about 2x faster on CPUs with AMX/AVX512-BF16).
@@ -127,7 +130,8 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 100
-    schedule: Literal["cosine", "constant"] = "cosine"
+    schedule: Literal["cosine", "constant", "linear"] = "cosine"
+    decay_from: float = 0.0
     grad_clip: float | None = 1.0
     seed: int = 0
     amp: bool = True
@@ -145,6 +149,8 @@ class TrainConfig:
         if self.weight_decay < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0 or self.workers < 0:
             raise InputError("weight_decay, warmup_steps, checkpoint_every and workers must not be negative.")
         check_literals(self)
+        if not 0.0 <= self.decay_from <= 1.0:
+            raise InputError(f"decay_from must lie in [0, 1], got {self.decay_from}.")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise InputError(f"grad_clip must be positive or None, got {self.grad_clip}.")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -218,6 +224,14 @@ class Task:
             out = self.loss(models, batch, ctx.generator)
         ctx.update(out.loss, optimisers["main"])
         return out
+
+    def state_dict(self) -> dict:
+        """State the task keeps between steps (e.g. a GAN's image pools), saved in checkpoint.pt.
+        Default: none."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what `state_dict` returned (called on resume; not called for checkpoints without it)."""
 
 
 @dataclass
@@ -321,6 +335,10 @@ def _lr_lambda(config: TrainConfig, total_steps: int) -> Callable[[int], float]:
             return 0.01 + 0.99 * step / config.warmup_steps
         if config.schedule == "constant":
             return 1.0
+        if config.schedule == "linear":
+            # anchors: lr * (1 - max(0, e - n_epochs) / (n_epochs_decay + 1)), here per step
+            hold = max(config.warmup_steps, int(round(config.decay_from * total_steps)))
+            return 1.0 - max(0, step - hold) / (max(0, total_steps - hold) + 1)
         span = max(1, total_steps - config.warmup_steps)
         progress = min(1.0, (step - config.warmup_steps) / span)
         return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress))
@@ -495,6 +513,8 @@ class _Run:
         self.history = History(**state["history"])
         self.epoch, self.step_in_epoch, self.running = state["epoch"], state["step_in_epoch"], state["running"]
         self.best_val = state["best_val"]
+        if state.get("task"):
+            self.task.load_state_dict(state["task"])
 
     def _wrapped(self) -> Models:
         """The models as the task sees them: each trainable one in DistributedDataParallel under torchrun."""
@@ -529,7 +549,8 @@ class _Run:
                    "schedulers": {k: s.state_dict() for k, s in self.schedulers.items()},
                    "generator": generators, "torch_rng": torch.get_rng_state(),
                    "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "running": self.running,
-                   "history": asdict(self.history), "best_val": self.best_val, "config": self.config},
+                   "history": asdict(self.history), "best_val": self.best_val, "config": self.config,
+                   "task": self.task.state_dict()},
                   self.run_dir / CHECKPOINT)
             fileio.write_json(self.run_dir / HISTORY, asdict(self.history))
 

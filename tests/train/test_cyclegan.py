@@ -145,7 +145,32 @@ def test_train_cyclegan_tiny_end_to_end(tmp_path, capsys):
         assert (run / name).is_file(), name
     history = json.loads((run / "history.json").read_text())
     assert len(history["epochs"]) == PRESETS["tiny"].total_epochs and "train_d" in history["epochs"][0]
+    from bronchopt.train.loop import load_checkpoint
+
+    pools = load_checkpoint(run)["task"]
+    assert set(pools) == {"pool_a", "pool_b"} and len(pools["pool_b"]["images"]) > 0
+    lrs = [e["lr"] for e in history["epochs"]]
+    assert lrs[-1] < lrs[0]  # held, then the linear decay
     assert main(["translate", str(run / "generator.pt"), str(src), str(tmp_path / "out")]) == 0
     assert len(list((tmp_path / "out").glob("*.png"))) == 4
     assert main(["train", "cyclegan", "--source", str(tmp_path / "none"), "--target", str(tgt), "--out",
                  str(tmp_path / "r2"), "--preset", "tiny"]) == 2
+
+
+def test_image_pool_state_round_trip():
+    """The pools go into the checkpoint: a restored pool holds the same images and draws the same."""
+    from bronchopt.models.cyclegan import ImagePool
+
+    g = torch.Generator().manual_seed(0)
+    pool = ImagePool(3, seed=5)
+    for _ in range(3):
+        pool.query(torch.rand(2, 3, 4, 4, generator=g))
+    state = pool.state_dict()
+    other = ImagePool(3, seed=99)
+    other.load_state_dict(state)
+    assert len(other.images) == 3 and all(torch.equal(a, b) for a, b in zip(pool.images, other.images))
+    batch = torch.rand(4, 3, 4, 4, generator=g)
+    assert torch.equal(pool.query(batch), other.query(batch))
+    empty = ImagePool(3)
+    empty.load_state_dict(ImagePool(3).state_dict())
+    assert empty.images == []

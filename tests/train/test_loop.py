@@ -185,3 +185,46 @@ def test_a_two_model_gan_trains_checkpoints_and_resumes(tmp_path):
         for a, b in zip(m_full[name].state_dict().values(), m_res[name].state_dict().values()):
             assert torch.equal(a, b)
     assert set(load_checkpoint(tmp_path / "b", BEST)["models"]) == {"g", "d"}
+
+
+def test_linear_schedule_holds_then_decays_towards_zero():
+    """The CycleGAN anchors' rule: the rate is held for `decay_from` of the steps, then falls linearly."""
+    from bronchopt.train.loop import _lr_lambda
+
+    f = _lr_lambda(TrainConfig(warmup_steps=0, schedule="linear", decay_from=0.5), total_steps=100)
+    assert f(0) == 1.0 and f(50) == 1.0
+    values = [f(s) for s in range(50, 100)]
+    assert all(a > b for a, b in zip(values, values[1:]))  # strictly decreasing
+    assert 0.0 < f(99) < 0.05
+    assert abs((f(60) - f(70)) - (f(80) - f(90))) < 1e-12  # linear
+    with pytest.raises(InputError):
+        TrainConfig(schedule="linear", decay_from=1.5)
+
+
+class _CountingTask(ToyTask):
+    """A task with state between steps (like a GAN's image pools): how many steps it has seen."""
+
+    def __init__(self) -> None:
+        self.seen = 0
+
+    def loss(self, model, batch, generator):
+        if generator is not None:
+            self.seen += 1
+        return super().loss(model, batch, generator)
+
+    def state_dict(self):
+        return {"seen": self.seen}
+
+    def load_state_dict(self, state):
+        self.seen = state["seen"]
+
+
+def test_task_state_is_checkpointed_and_restored(tmp_path):
+    cfg = TrainConfig(epochs=2, batch_size=8, lr=1e-2, warmup_steps=0, amp=False, checkpoint_every=0)
+    config = {"train": asdict(cfg)}
+    task = _CountingTask()
+    fit(toy_model(0), task, Toy(), None, cfg, tmp_path, config, progress=False, stop_after_steps=3)
+    assert task.seen == 3 and load_checkpoint(tmp_path)["task"] == {"seen": 3}
+    resumed = _CountingTask()
+    fit(toy_model(0), resumed, Toy(), None, cfg, tmp_path, config, resume=True, progress=False)
+    assert resumed.seen == 10  # 3 restored + the 7 steps left of 2 epochs of 5
