@@ -3,8 +3,9 @@
     diffrend         depth estimated from the RGB frame, the paper's refiner (Adam on 1 - MS-SSIM,
                      3 repeats x 3 steps; `RefinerConfig.paper()`)
     diffrend-best    depth estimated from the RGB frame, the default (benchmark-chosen) refiner:
-                     multi-start coarse-to-fine Levenberg-Marquardt (`RefinerConfig()`), with the
-                     anatomy-aware hypotheses near T_init among its starts (`HypothesisConfig()`)
+                     multi-start coarse-to-fine Levenberg-Marquardt (`RefinerConfig.search()`: the
+                     default with a weaker rotation prior), with the anatomy-aware hypotheses near
+                     T_init among its starts (`HypothesisConfig()`)
     diffrend-oracle  the true depth at the true pose instead of the estimate, with the settings of
                      diffrend-best: the upper bound that separates the refiner's own error from the
                      depth estimator's (an oracle: `needs_true_depth = True`)
@@ -202,8 +203,8 @@ class DiffRendMethod:
 
 VARIANTS: dict[str, dict] = {
     "diffrend": dict(config=RefinerConfig.paper(), depth="estimate"),
-    "diffrend-best": dict(config=RefinerConfig(), depth="estimate", hypotheses=HypothesisConfig()),
-    "diffrend-oracle": dict(config=RefinerConfig(), depth="oracle", hypotheses=HypothesisConfig()),
+    "diffrend-best": dict(config=RefinerConfig.search(), depth="estimate", hypotheses=HypothesisConfig()),
+    "diffrend-oracle": dict(config=RefinerConfig.search(), depth="oracle", hypotheses=HypothesisConfig()),
 }
 """The DiffRend methods (see the module docstring): name -> `DiffRendMethod` arguments."""
 

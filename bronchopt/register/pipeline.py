@@ -80,7 +80,8 @@ class PipelineConfig:
             refiner's own schedule repeats within one call.
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
-        refiner: the refiner's settings (j = its steps).
+        refiner: the refiner's settings (j = its steps); default `RefinerConfig.search()`, the
+            refiner of `diffrend-best`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
@@ -89,7 +90,7 @@ class PipelineConfig:
     rounds: int = 1
     pose_steps: int | None = None
     refine: bool = True
-    refiner: RefinerConfig = field(default_factory=RefinerConfig)
+    refiner: RefinerConfig = field(default_factory=RefinerConfig.search)
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)

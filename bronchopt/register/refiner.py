@@ -157,6 +157,19 @@ class RefinerConfig:
                     start_angles_rad=(), keep_starts=0)
         return cls(**{**base, **overrides})
 
+    @classmethod
+    def search(cls, **overrides) -> "RefinerConfig":
+        """The refiner when the anatomy-aware hypotheses join its starts (`diffrend-best`,
+        `diffrend-oracle`, the pipeline): the default with the rotation prior at 0.02 instead of 0.1.
+        With hypotheses up to 0.6 rad from T_init, 0.1 outweighed the depth term (0.1 theta^2 = 0.016
+        at 0.4 rad, against depth losses of 0.001-0.003 between the right and a wrong basin): after the
+        first level it kept the chain nearest T_init's rotation instead of the right one, and pulled it
+        back, so with the true depth only 62-70 % of the phantoms' hard pairs ended within 1 mm & 0.05
+        rad. 0.02 reaches 88 % on two phantom benchmarks and, with the estimate, lowers the mean errors
+        at the same share made worse; 0.01 made more pairs worse, 0 many more (13 %).
+        (`benchmarks/bench_search.py`, BENCHMARKS.md "Search, latency and the field-of-view mask".)"""
+        return cls(**{"prior_rot": 0.02, **overrides})
+
     def with_(self, **changes) -> "RefinerConfig":
         return replace(self, **changes)
 

@@ -1,0 +1,238 @@
+"""Where the search misses, and what fixes it (issue 9, session 2), on procedural phantoms only.
+
+    .venv/bin/python benchmarks/bench_search.py --bench DIR --part diagnose [--levels hard] [--pairs N]
+    .venv/bin/python benchmarks/bench_search.py --bench DIR --part sweep --configs a,b [--depths oracle,estimate]
+
+(diagnose) With the true depth, per pair of the chosen levels, follows the search of `diffrend-oracle`
+    stage by stage and names the first stage that loses the truth:
+      candidates   no hypothesis within 1.5 mm & 0.2 rad of the truth (not in the basin)
+      kept         one is, but none of the kept hypotheses is (coarse scoring / kept set)
+      lm           a kept one is, but LM from it does not end within 1 mm & 0.05 rad (convergence)
+      chains       LM from a kept one would end precise, but the refiner drops it (keep_starts)
+      pick         a visited pose is precise but the refiner picks another (the final pick)
+      gate         the refiner's result is precise but the verifier keeps T_init
+(sweep) The share within 1 mm & 0.05 rad per level, mean errors and the share made worse than T_init
+    (> 1 mm or > 0.05 rad) of `diffrend-best`/`diffrend-oracle` under named search settings (`CONFIGS`).
+Raw lines are appended to benchmarks/results/search.txt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.dataset.sampling import spread_evenly
+from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.register.base import Frame
+from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
+from bronchopt.register.hypotheses import HypothesisConfig
+from bronchopt.register.refiner import RefinerConfig
+from bronchopt.register.verify import Evidence, VerifierConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+LEVELS = ("easy", "medium", "hard")
+
+
+def _err(T, T_gt) -> tuple[float, float]:
+    return translation_error_mm(T, T_gt), rotation_error_rad(T, T_gt)
+
+
+def _precise(T, T_gt) -> bool:
+    t, r = _err(T, T_gt)
+    return t <= 1.0 and r <= 0.05
+
+
+def _near(T, T_gt, mm=1.5, rad=0.2) -> bool:
+    t, r = _err(T, T_gt)
+    return t <= mm and r <= rad
+
+
+def _pairs(ds, n: int, levels) -> list:
+    out = []
+    for level in levels:
+        out += spread_evenly([p for p in ds.pairs() if p.level == level], n // len(levels))
+    return out
+
+
+def _frame(case, pair, oracle: bool) -> Frame:
+    return Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id),
+                 true_depth=case.depth(pair.frame_id) if oracle else None)
+
+
+def diagnose(ds, pairs, method: DiffRendMethod, lines: list[str]) -> None:
+    stages = Counter()
+    for pair in pairs:
+        case = ds.cases[pair.case]
+        anatomy = case.anatomy()
+        T_gt = np.asarray(case.poses[pair.frame_id])
+        T0 = np.asarray(pair.T_init, dtype=np.float64)
+        frame = _frame(case, pair, True)
+        parts, _ = method.parts_for(anatomy)
+        ev = Evidence(method.depth(frame, case.camera), T0, frame.rgb)
+        hyp = parts.hypotheses
+        C = hyp.candidates(T0)
+        near = np.array([_near(T, T_gt) for T in C], dtype=bool) if len(C) else np.zeros(0, bool)
+        scores = parts.verifier.score(C, ev, case.camera, size=hyp.config.coarse_size) if len(C) else np.zeros(0)
+        kept = hyp.select(C, scores) if len(C) else np.zeros((0, 4, 4))
+        kept_near = [K for K in kept if _near(K, T_gt)]
+        rank_near = int(np.min(np.argsort(np.argsort(scores))[near])) if near.any() else -1
+        # LM from each kept hypothesis alone (the refiner's schedule, one start, no rotations)
+        solo = parts.refiner.config.with_(start_angles_rad=())
+        from bronchopt.register.refiner import Refiner
+
+        r_solo = Refiner(parts.refiner.renderer, anatomy.sdf, solo)
+        solo_ok = [_precise(r_solo.refine(K, ev.depth, case.camera).pose, T_gt) for K in kept]
+        res = parts.refiner.refine(T0, ev.depth, case.camera, starts=kept if len(kept) else None)
+        visited_ok = any(_precise(T, T_gt) for T in res.trajectory)
+        result_ok = _precise(res.pose, T_gt)
+        out = method.register(frame, anatomy, T0, case.camera)
+        final_ok = _precise(out.pose, T_gt)
+        s_gt, s_res = parts.verifier.score(np.stack([T_gt, res.pose]), ev, case.camera)
+        if final_ok:
+            stage = "ok"
+        elif not near.any():
+            stage = "candidates"
+        elif not kept_near:
+            stage = "kept"
+        elif not any(solo_ok):
+            stage = "lm"
+        elif not visited_ok:
+            stage = "chains"
+        elif not result_ok:
+            stage = "pick"
+        else:
+            stage = "gate"
+        stages[stage] += 1
+        t0_, r0_ = _err(T0, T_gt)
+        t, r = _err(out.pose, T_gt)
+        lines.append(f"  {pair.case} {pair.pair_id:>5} {pair.level:6s} init {t0_:.2f}/{r0_:.3f} -> {t:.2f}/{r:.3f} "
+                     f"cands {len(C)} near {int(near.sum())} rank_near {rank_near} kept {len(kept)} "
+                     f"kept_near {len(kept_near)} solo_ok {sum(solo_ok)} visited_ok {int(visited_ok)} "
+                     f"s_gt {s_gt:.5f} s_res {s_res:.5f} -> {stage}")
+        print(lines[-1], flush=True)
+    lines.append("  stages: " + ", ".join(f"{k} {v}" for k, v in stages.most_common()))
+    print(lines[-1], flush=True)
+
+
+CONFIGS: dict[str, dict] = {
+    "default": {},
+    "ks3": {"refiner": dict(keep_starts=3)},
+    "ks5": {"refiner": dict(keep_starts=5)},
+    "noprior": {"refiner": dict(prior_rot=0.0)},
+    "ks3-noprior": {"refiner": dict(keep_starts=3, prior_rot=0.0)},
+    "ks5-noprior": {"refiner": dict(keep_starts=5, prior_rot=0.0)},
+    "prior.01": {"refiner": dict(prior_rot=0.01)},
+    "ks3-prior.01": {"refiner": dict(keep_starts=3, prior_rot=0.01)},
+    "prior.003": {"refiner": dict(prior_rot=0.003)},
+    "prior.02": {"refiner": dict(prior_rot=0.02)},
+    "prior.03": {"refiner": dict(prior_rot=0.03)},
+    "ks2-prior.01": {"refiner": dict(keep_starts=2, prior_rot=0.01)},
+    "steps-3-7-8": {"refiner": dict(steps=(3, 7, 8))},
+    "ks3-steps-3-7-8": {"refiner": dict(keep_starts=3, steps=(3, 7, 8))},
+    "nogate": {"verifier": dict(max_score=float("inf"))},
+}
+"""name -> overrides: `refiner`, `hypotheses`, `verifier` dicts of field changes."""
+
+
+def make(name: str, depth: str) -> DiffRendMethod:
+    over = CONFIGS[name]
+    base = VARIANTS["diffrend-oracle" if depth == "oracle" else "diffrend-best"]
+    return DiffRendMethod(config=base["config"].with_(**over.get("refiner", {})), depth=depth,
+                          hypotheses=HypothesisConfig(**{**HypothesisConfig().__dict__, **over.get("hypotheses", {})}),
+                          verifier=VerifierConfig(**{**VerifierConfig().__dict__, **over.get("verifier", {})}))
+
+
+def sweep(ds, pairs, names, depths, lines: list[str]) -> None:
+    for name in names:
+        for depth in depths:
+            method = make(name, depth)
+            rows, walls = [], []
+            for pair in pairs:
+                case = ds.cases[pair.case]
+                T_gt = np.asarray(case.poses[pair.frame_id])
+                t0 = time.perf_counter()
+                res = method.register(_frame(case, pair, depth == "oracle"), case.anatomy(), pair.T_init, case.camera)
+                walls.append(time.perf_counter() - t0 - res.timings.get("setup_s", 0.0))
+                t, r = _err(res.pose, T_gt)
+                t0_, r0_ = _err(pair.T_init, T_gt)
+                rows.append((pair.level, t, r, t <= 1.0 and r <= 0.05, (t > t0_ + 1.0) or (r > r0_ + 0.05)))
+            cells = []
+            for level in LEVELS + ("all",):
+                sel = [x for x in rows if level == "all" or x[0] == level]
+                if not sel:
+                    continue
+                cells.append(f"{level} p{100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
+                             f"{np.mean([x[2] for x in sel]):.3f} w{100 * np.mean([x[4] for x in sel]):.1f}%")
+            lines.append(f"  {name:24s} {depth:8s} " + " | ".join(cells)
+                         + f" | median {1e3 * np.median(walls[1:] or walls):.0f} ms")
+            print(lines[-1], flush=True)
+
+
+def latency(ds, pairs, names: list[str], lines: list[str]) -> None:
+    """Per-frame wall time (median, per-case setup and the first frame excluded) of the registered
+    methods `names`, one torch thread, with each stage's median and share of the median frame."""
+    from bronchopt.register.base import make_method
+
+    for name in names:
+        method = make_method(name)
+        walls, stages = [], {}
+        for i, pair in enumerate(pairs):
+            case = ds.cases[pair.case]
+            frame = Frame(case.name, pair.frame_id, case.image(pair.frame_id))
+            t0 = time.perf_counter()
+            res = method.register(frame, case.anatomy(), pair.T_init, case.camera)
+            wall = time.perf_counter() - t0 - res.timings.get("setup_s", 0.0)
+            if i == 0:
+                continue
+            walls.append(wall)
+            for k, v in res.timings.items():
+                if k != "setup_s":
+                    stages.setdefault(k, []).append(v)
+        med = float(np.median(walls))
+        st = ", ".join(f"{k[:-2]} {1e3 * np.median(v):.0f} ({100 * np.median(v) / med:.0f} %)"
+                       for k, v in stages.items())
+        lines.append(f"  {name:16s} median {1e3 * med:.0f} ms/frame, mean {1e3 * np.mean(walls):.0f}; stage medians ms: {st}")
+        print(lines[-1], flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bench", type=Path, required=True, help="a phantom benchmark dataset")
+    parser.add_argument("--part", default="diagnose")
+    parser.add_argument("--levels", default="hard")
+    parser.add_argument("--pairs", type=int, default=40)
+    parser.add_argument("--configs", default="default")
+    parser.add_argument("--methods", default="diffrend-best,bronchopt", help="(latency) methods")
+    parser.add_argument("--depths", default="oracle,estimate")
+    parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "search.txt")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    ds = load_dataset(args.bench)
+    pairs = _pairs(ds, args.pairs, args.levels.split(","))
+    lines = machine_lines() + [f"pairs: {len(pairs)} ({args.levels}) of {args.bench}"]
+    if "diagnose" in args.part:
+        lines.append("(diagnose) diffrend-oracle, true depth")
+        diagnose(ds, pairs, make("default", "oracle"), lines)
+    if "sweep" in args.part:
+        lines.append("(sweep) p = within 1 mm & 0.05 rad, mean trans mm/rot rad, w = worse than T_init")
+        sweep(ds, pairs, args.configs.split(","), args.depths.split(","), lines)
+    if "latency" in args.part:
+        lines.append("(latency) 1 torch thread, estimated depth, per-case setup excluded")
+        latency(ds, pairs, args.methods.split(","), lines)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.output, "a") as f:
+        f.write("\n".join(lines) + "\n\n")
+
+
+if __name__ == "__main__":
+    main()
