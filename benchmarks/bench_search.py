@@ -139,6 +139,10 @@ CONFIGS: dict[str, dict] = {
     "ks2-prior.01": {"refiner": dict(keep_starts=2, prior_rot=0.01)},
     "steps-3-7-8": {"refiner": dict(steps=(3, 7, 8))},
     "ks3-steps-3-7-8": {"refiner": dict(keep_starts=3, steps=(3, 7, 8))},
+    "visited": {"refiner": dict(select="visited")},
+    "c16": {"hypotheses": dict(coarse_size=16)},
+    "angles-none": {"refiner": dict(start_angles_rad=())},
+    "angles-.25": {"refiner": dict(start_angles_rad=(0.25,))},
     "nogate": {"verifier": dict(max_score=float("inf"))},
 }
 """name -> overrides: `refiner`, `hypotheses`, `verifier` dicts of field changes."""

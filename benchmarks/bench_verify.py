@@ -180,7 +180,7 @@ def ranking(ds, pairs, refiner: RefinerConfig, lines: list[str]) -> None:
             parts, _ = method.parts_for(anatomy)
             target = method.depth(frame, case.camera)
             evidence = Evidence(target, np.asarray(pair.T_init), frame.rgb)
-            _, traj, _ = parts.refine(evidence, case.camera)
+            traj = parts.refine(evidence, case.camera).trajectory
             wrong = [T for T in traj if not _precise(*_errors(T, T_gt))]
             wrong = np.stack([np.asarray(pair.T_init)] + wrong[:: max(1, len(wrong) // 150)])
             for name, vcfg in verifier_terms().items():

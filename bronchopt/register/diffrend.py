@@ -25,7 +25,7 @@ total) and `verify_s` (the verifier's decision).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Callable, Literal
 
 import numpy as np
@@ -36,7 +36,7 @@ from bronchopt.geometry.camera import Camera
 from bronchopt.images import resize_map, rgb_to_tensor
 from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.hypotheses import HypothesisConfig, Hypotheses
-from bronchopt.register.refiner import Refiner, RefinerConfig
+from bronchopt.register.refiner import RefineResult, Refiner, RefinerConfig
 from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
@@ -119,25 +119,36 @@ class CaseParts:
         kept = self.hypotheses.select(C, scores)
         return kept if len(kept) else None
 
-    def candidates(self, pose: np.ndarray, trajectory: np.ndarray, limit: int = 64) -> np.ndarray:
-        """The refiner's candidates for the verifier `(N, 4, 4)`: its result, and when the verifier
-        weighs more than the refiner's loss, also (up to `limit`, evenly) every pose it visited."""
+    def candidates(self, result: RefineResult, limit: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        """The refiner's candidates for the verifier `(N, 4, 4)` and their known verifier scores
+        `(N,)` (NaN: to be scored): its result, and when the verifier weighs more than the refiner's
+        loss, also (up to `limit`, evenly) every pose it visited. When the verifier's score is the
+        refiner's own finest-level loss, the result's is known (`RefineResult.losses[-1]`)."""
         if self.verifier.same_as_refiner:
-            return pose[None]
-        step = max(1, len(trajectory) // limit)
-        return np.concatenate([pose[None], trajectory[1::step]])
+            known = result.losses[-1] if self.scores_are_losses else np.nan
+            return result.pose[None], np.array([known])
+        traj = result.trajectory
+        step = max(1, len(traj) // limit)
+        C = np.concatenate([result.pose[None], traj[1::step]])
+        return C, np.full(len(C), np.nan)
+
+    @property
+    def scores_are_losses(self) -> bool:
+        """True when the verifier's score of a pose equals the refiner's finest-level loss (no extra
+        verifier term, same size, no tracker prior at the finest level)."""
+        ref = self.refiner
+        return self.verifier.same_as_refiner and not ref.prior_at(len(ref.config.sizes) - 1)
 
     def refine(self, evidence: Evidence, camera: Camera, T_start: np.ndarray | None = None,
-               hypotheses: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+               hypotheses: bool = True) -> RefineResult:
         """The refiner from `T_start (4, 4)` (default `evidence.T_init`) and, if `hypotheses`, the
-        hypotheses near `T_init`: its result `(4, 4)`, trajectory `(N, 4, 4)` and timings
-        (`hypotheses_s` and the refiner's)."""
+        hypotheses near `T_init`; its timings gain `hypotheses_s`."""
         t0 = time.perf_counter()
         starts = self.starts(evidence, camera) if hypotheses else None
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
         result = self.refiner.refine(T0, evidence.depth, camera, starts=starts)
-        return result.pose, result.trajectory, {"hypotheses_s": t1 - t0, **result.timings}
+        return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings})
 
 
 class DiffRendMethod:
@@ -192,12 +203,17 @@ class DiffRendMethod:
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
         with timer("refine_s"):
-            pose, trajectory, refine_timings = parts.refine(evidence, camera)
+            result = parts.refine(evidence, camera)
         with timer("verify_s"):
-            decision = parts.verifier.decide(np.stack([T_init, *parts.candidates(pose, trajectory)]), evidence, camera)
+            C, known = parts.candidates(result)
+            # the refiner started from T_init, so its loss of T_init (losses[0]) is T_init's score
+            s_init = result.losses[0] if parts.scores_are_losses else np.nan
+            decision = parts.verifier.decide(np.concatenate([T_init[None], C]), evidence, camera,
+                                             known=np.r_[s_init, known])
+        trajectory = result.trajectory
         if decision.index == 0 and not np.array_equal(trajectory[-1], T_init):
             trajectory = np.concatenate([trajectory, T_init[None]])
-        return RegistrationResult(pose=decision.pose, trajectory=trajectory, timings={**timer.seconds, **refine_timings},
+        return RegistrationResult(pose=decision.pose, trajectory=trajectory, timings={**timer.seconds, **result.timings},
                                   confidence=decision.confidence)
 
 

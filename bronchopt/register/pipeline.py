@@ -164,7 +164,9 @@ class BronchOptPipeline:
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
 
-        T, trajectory = T_init, [T_init]
+        # every score is computed once: the refiner's own losses where they are the verifier's, and
+        # each decision's scores carried to the next (`Verifier.decide(known=...)`)
+        T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
         for k in range(cfg.rounds):
             with timer("render_s"):
                 d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
@@ -173,18 +175,24 @@ class BronchOptPipeline:
             with timer("pose_s"):
                 it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
                 steps = [p[0].numpy().copy() for p in it.poses]
-            candidates = [T, *steps]
+            candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:
                 with timer("refine_s"):
-                    start = steps[-1] if steps else T
-                    R, visited, _ = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
-                candidates += list(parts.candidates(R, visited))
-                trajectory += list(visited[1:])
+                    start = steps[-1] if steps else T  # candidates[len(steps)]
+                    result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
+                C, kn = parts.candidates(result)
+                if parts.scores_are_losses:
+                    known[len(steps)] = result.losses[0]
+                candidates += list(C)
+                known += list(kn)
+                trajectory += list(result.trajectory[1:])
             with timer("verify_s"):
-                T = parts.verifier.decide(np.stack(candidates), evidence, camera).pose
+                d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known))
+            T, s_T = d.pose, d.scores[d.index]
+            s_init = d.scores[0] if k == 0 else s_init
         with timer("verify_s"):
-            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera)
+            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]))
         if not np.array_equal(trajectory[-1], decision.pose):
             trajectory.append(decision.pose)
         return RegistrationResult(pose=decision.pose, trajectory=np.stack(trajectory), timings=timer.seconds,

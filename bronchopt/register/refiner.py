@@ -135,6 +135,11 @@ class RefinerConfig:
     (4 starts per angle), besides the initial pose itself."""
     keep_starts: int = 1
     """hypotheses carried past the first level, best first (0: all)."""
+    select: Literal["visited", "final"] = "visited"
+    """which poses the result is picked from by the finest-level loss: `visited`, every iterate (the
+    coarse levels' are scored at the finest size at the end: ~60-150 renders); `final`, the initial
+    pose and the finest level's iterates, its starts included (their losses are known there: one
+    render at the end). On the phantoms `final` gave the same or lower errors (`RefinerConfig.search`)."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -166,9 +171,12 @@ class RefinerConfig:
         first level it kept the chain nearest T_init's rotation instead of the right one, and pulled it
         back, so with the true depth only 62-70 % of the phantoms' hard pairs ended within 1 mm & 0.05
         rad. 0.02 reaches 88 % on two phantom benchmarks and, with the estimate, lowers the mean errors
-        at the same share made worse; 0.01 made more pairs worse, 0 many more (13 %).
+        at the same share made worse; 0.01 made more pairs worse, 0 many more (13 %). It picks its
+        result among the finest level's iterates and T_init (`select="final"`), not every iterate,
+        and turns T_init by +-0.25 rad only (5 rotation starts, not 9: with the hypotheses the 0.5 rad
+        ones never won on the phantoms; dropping all rotation starts made more pairs worse).
         (`benchmarks/bench_search.py`, BENCHMARKS.md "Search, latency and the field-of-view mask".)"""
-        return cls(**{"prior_rot": 0.02, **overrides})
+        return cls(**{"prior_rot": 0.02, "select": "final", "start_angles_rad": (0.25,), **overrides})
 
     def with_(self, **changes) -> "RefinerConfig":
         return replace(self, **changes)
@@ -183,7 +191,8 @@ class RefineResult:
         trajectory: (N, 4, 4) float64 every pose visited, the initial pose first and `pose` last (it is
             repeated at the end when it was visited earlier).
         losses: (N,) float64 the refiner's loss of each trajectory pose at the finest size (inf where
-            not finite).
+            not finite; NaN where not scored, with `select="final"`); `losses[0]` is the initial pose's,
+            `losses[-1]` the result's.
         timings: stage -> seconds: `cast_s` (Embree), `optimise_s` (torch steps, cast excluded),
             `select_s` (scoring the trajectory at the finest size, cast included).
     """
@@ -510,7 +519,7 @@ class Refiner:
         cfg = self.config
         level = target_level(target_depth, camera, cfg.sizes[-1] if size is None else size)
         li = len(cfg.sizes) - 1 if level_index is None else level_index
-        return Objective(self.scene, cfg, level, _as_pose(T_init), self._prior_at(li), clock)
+        return Objective(self.scene, cfg, level, _as_pose(T_init), self.prior_at(li), clock)
 
     def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
                camera: Camera, starts: np.ndarray | torch.Tensor | None = None) -> RefineResult:
@@ -525,7 +534,7 @@ class Refiner:
         t_start = time.perf_counter()
         clock = CastClock()
         T0 = _as_pose(T_init)
-        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size), T0, self._prior_at(li), clock)
+        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size), T0, self.prior_at(li), clock)
                       for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
@@ -539,7 +548,9 @@ class Refiner:
             for li, (objective, n_steps) in enumerate(zip(objectives, cfg.steps)):
                 first = k == 0 and li == 0  # only the first level records its starting poses
                 at_final = objective.level.camera == final.level.camera
-                T, cost = step(objective, T, n_steps, lambda p, c, f=at_final: visited.add(p, c, f), first)
+                # (select="final") the finest level records its starts too: their loss comes free
+                record_start = first or (cfg.select == "final" and at_final)
+                T, cost = step(objective, T, n_steps, lambda p, c, f=at_final: visited.add(p, c, f), record_start)
                 if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
                     T = T[torch.argsort(cost)[: cfg.keep_starts]]
         t_opt = time.perf_counter()
@@ -547,13 +558,24 @@ class Refiner:
 
         poses, losses = visited.poses(), visited.losses()
         unknown = torch.isnan(losses)
-        if unknown.any():
-            losses[unknown] = final.cost(poses[unknown])
-        best = int(torch.argmin(losses))  # the first minimum: the initial pose wins ties
+        if cfg.select == "visited":
+            if unknown.any():
+                losses[unknown] = final.cost(poses[unknown])
+            pool, pool_losses = poses, losses
+        else:  # the initial pose (scored now), then the finest-level iterates: the initial pose wins ties
+            pool = torch.cat([poses[:1], poses[~unknown]])
+            pool_losses = torch.cat([final.cost(poses[:1]), losses[~unknown]])
+        best = int(torch.argmin(pool_losses))  # the first minimum: the initial pose wins ties
         traj, loss_np = poses.numpy(), losses.numpy()
-        if best != len(traj) - 1:
-            traj = np.concatenate([traj, traj[best:best + 1]])
-            loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        if cfg.select == "visited":
+            if best != len(traj) - 1:
+                traj = np.concatenate([traj, traj[best:best + 1]])
+                loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        else:
+            loss_np[0] = float(pool_losses[0])  # the initial pose (the first start)
+            if not (best == len(pool) - 1 and not unknown[-1]):
+                traj = np.concatenate([traj, pool[best:best + 1].numpy()])
+                loss_np = np.concatenate([loss_np, pool_losses[best:best + 1].numpy()])
         t_end = time.perf_counter()
         timings = {"cast_s": clock.seconds, "optimise_s": (t_opt - t_start) - cast_opt,
                    "select_s": t_end - t_opt}
@@ -569,7 +591,8 @@ class Refiner:
         T = T[None] if T.ndim == 2 else T
         return self.objective(target_depth, camera, T[0] if T_init is None else T_init, size).cost(T).numpy()
 
-    def _prior_at(self, level_index: int) -> bool:
+    def prior_at(self, level_index: int) -> bool:
+        """Whether the tracker prior is part of the loss at level `level_index`."""
         cfg = self.config
         on = cfg.prior_levels == "all" or level_index < len(cfg.sizes) - 1
         return on and (cfg.prior_rot > 0 or cfg.prior_trans > 0)

@@ -160,15 +160,24 @@ class Verifier:
         bright = np.mean(grey >= 255 - cfg.dark_level)
         return bool(grey.std() >= cfg.blank_std and dark < 0.99 and bright < 0.99)
 
-    def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera) -> Decision:
+    def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera,
+               known: np.ndarray | None = None) -> Decision:
         """Choose among `candidates (N, 4, 4)`, the first of which is the incumbent (`T_init`, or the
         current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`,
         is at most `max_score` and the frame has evidence; else the incumbent. The confidence is
-        relative to the incumbent."""
+        relative to the incumbent. `known (N,)`: scores already computed for this evidence (e.g. the
+        refiner's own finest-level losses when `same_as_refiner`, or an earlier decision's), NaN where
+        still to be scored; only those are rendered."""
         C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
         if not self.has_evidence(evidence):
             return Decision(0, C[0].copy(), np.full(len(C), np.nan), 0.0)
-        scores = self.score(C, evidence, camera)
+        if known is None:
+            scores = self.score(C, evidence, camera)
+        else:
+            scores = np.array(known, dtype=np.float64).reshape(len(C))
+            todo = np.isnan(scores)
+            if todo.any():
+                scores[todo] = self.score(C[todo], evidence, camera)
         best = int(np.argmin(scores))  # the first minimum: T_init wins ties
         gain = float(scores[0] - scores[best]) if np.isfinite(scores[best]) else 0.0
         if not np.isfinite(scores[0]):
