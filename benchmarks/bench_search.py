@@ -33,7 +33,6 @@ from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.register.base import Frame
 from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
 from bronchopt.register.hypotheses import HypothesisConfig
-from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import Evidence, VerifierConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -143,13 +142,20 @@ CONFIGS: dict[str, dict] = {
     "c16": {"hypotheses": dict(coarse_size=16)},
     "angles-none": {"refiner": dict(start_angles_rad=())},
     "angles-.25": {"refiner": dict(start_angles_rad=(0.25,))},
+    "bronchopt": {"pipeline": {}},
+    "bronchopt-1step": {"pipeline": dict(pose_steps=1)},
+    "bronchopt-0step": {"pipeline": dict(pose_steps=0)},
     "nogate": {"verifier": dict(max_score=float("inf"))},
 }
 """name -> overrides: `refiner`, `hypotheses`, `verifier` dicts of field changes."""
 
 
-def make(name: str, depth: str) -> DiffRendMethod:
+def make(name: str, depth: str):
     over = CONFIGS[name]
+    if "pipeline" in over:  # the full method (`bronchopt`) with pipeline overrides
+        from bronchopt.register.pipeline import VARIANTS as PIPELINES, shipped_pipeline
+
+        return shipped_pipeline(**{**PIPELINES["bronchopt"], "depth": depth, **over["pipeline"]})
     base = VARIANTS["diffrend-oracle" if depth == "oracle" else "diffrend-best"]
     return DiffRendMethod(config=base["config"].with_(**over.get("refiner", {})), depth=depth,
                           hypotheses=HypothesisConfig(**{**HypothesisConfig().__dict__, **over.get("hypotheses", {})}),

@@ -14,6 +14,8 @@ Resizes (the one place each kind lives):
   (the refiner's levels: point samples, like a render at that size);
 - `resize_map`: a smooth per-pixel map (log-depth, a relative depth estimate), bilinear.
 Normalisations: `rgb_to_input`, `depth_to_input` (the encoder's input convention).
+Field of view: `fov_disc` (a calibrated circular mask), `detect_fov_mask` (the black surround of a
+scope's frame), `resize_mask` (a validity mask at another size).
 """
 
 from __future__ import annotations
@@ -119,6 +121,49 @@ def resize_map(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if tuple(x.shape[-2:]) == tuple(size):
         return x
     return F.interpolate(x[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
+
+
+# --- the scope's field of view ---------------------------------------------------------------------
+
+def fov_disc(height: int, width: int, cx: float, cy: float, radius_px: float) -> np.ndarray:
+    """(H, W) bool, True inside the circular field of view of radius `radius_px` about `(cx, cy)` px
+    (a calibrated scope: `calibration.json`'s `fov_radius_px` about the principal point)."""
+    v, u = np.mgrid[0:height, 0:width]
+    return (u - cx) ** 2 + (v - cy) ** 2 <= radius_px ** 2
+
+
+def detect_fov_mask(rgb: np.ndarray, dark_level: float = 12.0, min_share: float = 0.01,
+                    margin_px: int = 1) -> np.ndarray | None:
+    """The field of view of a frame `(H, W, 3) uint8` whose scope shows black outside it: (H, W) bool,
+    True inside; None when there is no such region (nothing to ignore).
+
+    Outside = the near-black pixels (grey <= `dark_level`, 0-255) connected to the image border, when
+    they cover at least `min_share` of the frame, grown by `margin_px` (the soft or compressed edge).
+    A dark lumen inside the image is not connected to the border through black, so it stays inside.
+    """
+    from scipy import ndimage
+
+    grey = np.asarray(rgb, dtype=np.float32).mean(-1)
+    dark = grey <= dark_level
+    if not dark.any():
+        return None
+    labels, n = ndimage.label(dark)
+    border = np.unique(np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    outside = np.isin(labels, border[border > 0])
+    if outside.mean() < min_share or outside.all():
+        return None
+    if margin_px > 0:
+        outside = ndimage.binary_dilation(outside, iterations=margin_px)
+    return ~outside
+
+
+def resize_mask(mask: np.ndarray | torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A validity mask `(H, W)` bool at `size = (h, w)`: (h, w) bool, True where at least half of the
+    output pixel's area is True."""
+    m = torch.as_tensor(np.asarray(mask, dtype=np.float32))[None, None]
+    if tuple(m.shape[-2:]) == tuple(size):
+        return m[0, 0] > 0.5
+    return F.interpolate(m, size=size, mode="area")[0, 0] >= 0.5
 
 
 # --- the encoder's input convention ----------------------------------------------------------------

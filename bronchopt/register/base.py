@@ -36,12 +36,15 @@ class Frame:
         frame_id: its id in the case.
         rgb: (H, W, 3) uint8 image.
         true_depth: (H, W) float32 mm at the true pose, given only to oracle methods; None otherwise.
+        fov_mask: (H, W) bool, True inside the scope's field of view when it is known (a calibrated
+            `fov_radius_px`: `images.fov_disc`); None: methods detect it from the frame.
     """
 
     case: str
     frame_id: int
     rgb: np.ndarray
     true_depth: np.ndarray | None = None
+    fov_mask: np.ndarray | None = None
 
 
 @dataclass

@@ -147,7 +147,7 @@ class CaseParts:
         starts = self.starts(evidence, camera) if hypotheses else None
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
-        result = self.refiner.refine(T0, evidence.depth, camera, starts=starts)
+        result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
         return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings})
 
 
@@ -198,7 +198,7 @@ class DiffRendMethod:
         T_init = np.asarray(T_init, dtype=np.float64)
         timer = Timer(setup_s=setup_s)
         with timer("depth_s"):
-            evidence = Evidence(self.depth(frame, camera), T_init, frame.rgb)
+            evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
         if not parts.verifier.has_evidence(evidence):
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)

@@ -65,7 +65,7 @@ from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
 from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
-from bronchopt.register.verify import Evidence, VerifierConfig
+from bronchopt.register.verify import VerifierConfig
 
 __all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "shipped_pipeline", "variant"]
 
@@ -156,10 +156,12 @@ class BronchOptPipeline:
         timer = Timer(setup_s=setup_s)
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
-        with timer("encode_frame_s"):
-            F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
+        head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
+        if head:
+            with timer("encode_frame_s"):
+                F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
         with timer("depth_s"):
-            evidence = Evidence(self.depth(frame, camera), T_init, frame.rgb)
+            evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
         if not parts.verifier.has_evidence(evidence):
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
@@ -168,13 +170,15 @@ class BronchOptPipeline:
         # each decision's scores carried to the next (`Verifier.decide(known=...)`)
         T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
         for k in range(cfg.rounds):
-            with timer("render_s"):
-                d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
-            with timer("encode_depth_s"):
-                F_d = self.encoder(depth_to_input(d_k)).features
-            with timer("pose_s"):
-                it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
-                steps = [p[0].numpy().copy() for p in it.poses]
+            steps = []
+            if head:
+                with timer("render_s"):
+                    d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
+                with timer("encode_depth_s"):
+                    F_d = self.encoder(depth_to_input(d_k)).features
+                with timer("pose_s"):
+                    it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
+                    steps = [p[0].numpy().copy() for p in it.poses]
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:

@@ -48,7 +48,7 @@ from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
-from bronchopt.images import sample_depth
+from bronchopt.images import resize_mask, sample_depth
 from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.render.diff import DepthRenderer
@@ -211,6 +211,7 @@ class Level:
     camera: Camera
     target: torch.Tensor  # (1, h, w) float32, 0 where unknown
     target_valid: torch.Tensor  # (1, h, w) bool
+    mask: torch.Tensor | None = None  # (1, h, w) bool, the pixels compared (the field of view); None: all
 
 
 @dataclass
@@ -242,19 +243,28 @@ class Scene:
         return cls(renderer, grid, world_to_index, 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min()))
 
 
-def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: int) -> Level:
-    """The target depth `(H, W)` (positive where known; 0 or non-finite: unknown) at `size` px wide."""
+def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: int,
+                 mask: np.ndarray | torch.Tensor | None = None) -> Level:
+    """The target depth `(H, W)` (positive where known; 0 or non-finite: unknown) at `size` px wide.
+    `mask (H, W)` bool: the pixels to compare (the scope's field of view; None: all). Outside it
+    neither the target nor a render counts: such a pixel is neither compared nor charged as a miss."""
     d = torch.as_tensor(np.asarray(target_depth) if not isinstance(target_depth, torch.Tensor)
                         else target_depth).to(torch.float32)
     if d.shape != (camera.height, camera.width):
         raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
     valid = torch.isfinite(d) & (d > 0)
-    d = torch.where(valid, d, torch.zeros_like(d))
     h = max(1, int(round(size * camera.height / camera.width)))
+    m = None if mask is None else resize_mask(mask, (h, size))[None]
+    if mask is not None:
+        if tuple(np.shape(mask)) != (camera.height, camera.width):
+            raise ValueError(f"mask must be {(camera.height, camera.width)}, got {tuple(np.shape(mask))}")
+        valid = valid & torch.as_tensor(np.asarray(mask, dtype=bool))
+    d = torch.where(valid, d, torch.zeros_like(d))
     cam = camera.resized(size, h)
     if (h, size) == tuple(d.shape):
-        return Level(cam, d[None], valid[None])
-    return Level(cam, *sample_depth(d, valid, (h, size)))
+        return Level(cam, d[None], valid[None], m)
+    target, known = sample_depth(d, valid, (h, size))
+    return Level(cam, target, known if m is None else known & m, m)
 
 
 class Objective:
@@ -293,7 +303,7 @@ class Objective:
         tri = self._cast(T)
         with torch.no_grad():
             dr = self.scene.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
-            render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
+            render = self._render_cost(dr.depth, self._in_view(dr.valid)).to(torch.float64)
             if with_model:
                 s, grad_s = self._sdf_gradient(T)
             else:
@@ -303,7 +313,7 @@ class Objective:
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
                 return _Eval(cost)
-            grad, hess = self._render_model(dr)
+            grad, hess = self._render_model(dr, self._in_view(dr.valid))
             self.add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so
             # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
@@ -317,7 +327,7 @@ class Objective:
         cfg = self.config
         tri = self._cast(T)
         dr = self.scene.renderer.reintersect(T.to(torch.float32), self.level.camera, tri)
-        render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
+        render = self._render_cost(dr.depth, self._in_view(dr.valid)).to(torch.float64)
         return (cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
                 + self.prior(T))
 
@@ -399,12 +409,16 @@ class Objective:
         s = sample_sdf(T[:, None, :3, 3] + offsets, self.scene.sdf, self.scene.world_to_index)
         return s[:, 0], (s[:, 1:4] - s[:, 4:7]) / (2 * h)
 
-    def _render_model(self, dr) -> tuple[torch.Tensor, torch.Tensor]:
+    def _in_view(self, valid: torch.Tensor) -> torch.Tensor:
+        """Rendered hits `(B, h, w)` restricted to the level's field of view (if it has one)."""
+        return valid if self.level.mask is None else valid & self.level.mask
+
+    def _render_model(self, dr, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
         with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
         cfg, level = self.config, self.level
         B = dr.depth.shape[0]
-        r, common, union = logdepth_residual(dr.depth, dr.valid, level.target, level.target_valid)
+        r, common, union = logdepth_residual(dr.depth, valid, level.target, level.target_valid)
         cm = common.to(r.dtype)
         J = dr.jacobian / torch.where(common, dr.depth, torch.ones_like(dr.depth))[..., None]
         J = (J - (_masked_mean_vec(J, cm))[:, None, None]) * cm[..., None]
@@ -522,20 +536,22 @@ class Refiner:
         return Objective(self.scene, cfg, level, _as_pose(T_init), self.prior_at(li), clock)
 
     def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
-               camera: Camera, starts: np.ndarray | torch.Tensor | None = None) -> RefineResult:
+               camera: Camera, starts: np.ndarray | torch.Tensor | None = None,
+               mask: np.ndarray | torch.Tensor | None = None) -> RefineResult:
         """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
 
         `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
         depth); 0 or non-finite values mark unknown pixels. `starts (S, 4, 4)`: extra starting poses
         (e.g. hypotheses) after the config's rotations of `T_init`; the prior and the trust region
-        still refer to `T_init`.
+        still refer to `T_init`. `mask (H, W)` bool: the pixels compared (the scope's field of view;
+        None: all).
         """
         cfg = self.config
         t_start = time.perf_counter()
         clock = CastClock()
         T0 = _as_pose(T_init)
-        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size), T0, self.prior_at(li), clock)
-                      for li, size in enumerate(cfg.sizes)]
+        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size, mask), T0, self.prior_at(li),
+                                clock) for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
         T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from bronchopt.geometry.camera import Camera
+from bronchopt.images import detect_fov_mask, resize_mask
 from bronchopt.losses.render import logdepth_render_loss
 from bronchopt.register.refiner import Objective, RefinerConfig, Scene, target_level
 
@@ -64,6 +65,11 @@ class VerifierConfig:
     """a frame whose grey level varies less than this (std, 0-255) carries no evidence."""
     dark_level: float = 8.0
     """a frame whose pixels are at most this (or at least 255 minus it) on 99 % carries no evidence."""
+    fov: str = "detect"
+    """where the scope's field of view comes from when the frame brings none (`Frame.fov_mask`, e.g.
+    from a sequence's calibrated `fov_radius_px`): `detect`, the black surround connected to the
+    border (`images.detect_fov_mask`); `off`, every pixel counts. Outside it the depth estimate is
+    meaningless, so no score, refiner loss or blank check looks there."""
 
     def __post_init__(self) -> None:
         if self.size is not None and self.size < 8:
@@ -72,6 +78,8 @@ class VerifierConfig:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
         if not self.max_score > 0:
             raise ValueError("max_score must be > 0 (inf: off)")
+        if self.fov not in ("detect", "off"):
+            raise ValueError(f"fov must be 'detect' or 'off', got {self.fov!r}")
 
 
 @dataclass(frozen=True)
@@ -83,11 +91,13 @@ class Evidence:
             non-finite where unknown.
         T_init: (4, 4) float64 the tracked pose (T_world_cam, mm).
         rgb: (H, W, 3) uint8 the frame, or None (then the shading term and the blank check are off).
+        mask: (H, W) bool the pixels that count (the scope's field of view), or None: all.
     """
 
     depth: np.ndarray | torch.Tensor
     T_init: np.ndarray
     rgb: np.ndarray | None = None
+    mask: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -133,12 +143,25 @@ class Verifier:
         (the coarse scoring of hypotheses; decisions always use the verifier's size)."""
         T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
         T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-        level = target_level(evidence.depth, camera, self.size if size is None else size)
+        level = target_level(evidence.depth, camera, self.size if size is None else size, evidence.mask)
         objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
         cost = objective.cost(T)
         if self.config.shading > 0 and evidence.rgb is not None:
-            cost = cost + self.config.shading * self._shading(T, evidence.rgb, level.camera)
+            cost = cost + self.config.shading * self._shading(T, evidence.rgb, level)
         return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
+
+    def evidence(self, depth: np.ndarray | torch.Tensor, T_init: np.ndarray, frame) -> Evidence:
+        """The evidence of `frame` (`register.base.Frame`) with its `depth (H, W)`: the field of view
+        is the frame's own `fov_mask`, else (`fov="detect"`) the one detected from its RGB."""
+        mask = getattr(frame, "fov_mask", None)
+        if mask is None and self.config.fov == "detect" and frame.rgb is not None:
+            mask = detect_fov_mask(frame.rgb)
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            shape = tuple(np.shape(depth))
+            if mask.shape != shape:  # the frame's size differs from the camera's
+                mask = resize_mask(mask, shape).numpy()
+        return Evidence(depth, np.asarray(T_init, dtype=np.float64), frame.rgb, mask)
 
     @property
     def same_as_refiner(self) -> bool:
@@ -155,6 +178,10 @@ class Verifier:
         if evidence.rgb is None:
             return True
         grey = np.asarray(evidence.rgb, dtype=np.float64).mean(-1)
+        if evidence.mask is not None and evidence.mask.shape == grey.shape:
+            grey = grey[evidence.mask]
+        if grey.size == 0:
+            return False
         cfg = self.config
         dark = np.mean(grey <= cfg.dark_level)
         bright = np.mean(grey >= 255 - cfg.dark_level)
@@ -186,12 +213,13 @@ class Verifier:
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
 
-    def _shading(self, T: torch.Tensor, rgb: np.ndarray, camera: Camera) -> torch.Tensor:
+    def _shading(self, T: torch.Tensor, rgb: np.ndarray, level) -> torch.Tensor:
         """(B,) robust scale-invariant log difference between the predicted irradiance
         `cos(incidence) / r^2` of a point light at the camera centre and the frame's linear grey level
         at `camera`'s size (clipped pixels are unknown)."""
         from bronchopt.images import rgb_to_tensor
 
+        camera = level.camera
         img = rgb_to_tensor(np.ascontiguousarray(rgb))[None].mean(1, keepdim=True)  # (1, 1, H, W) [0, 1]
         img = torch.nn.functional.interpolate(img, size=(camera.height, camera.width), mode="area")[:, 0]
         known = (img > 0.03) & (img < 0.97)
@@ -205,5 +233,7 @@ class Verifier:
         r = hits.depth * ray_len
         pred = cos / r.clamp_min(1e-3).square()
         valid = (hits.depth > 0) & (cos > 0.05)
+        if level.mask is not None:
+            valid, known = valid & level.mask, known & level.mask
         # the same robust scale-invariant log comparison as the depth term, on irradiance
         return logdepth_render_loss(pred, valid, linear, known).to(torch.float64)
