@@ -30,6 +30,7 @@ import torch
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import spread_evenly
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
+from bronchopt.images import detect_fov_mask
 from bronchopt.register.base import Frame
 from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
 from bronchopt.register.hypotheses import HypothesisConfig
@@ -145,6 +146,7 @@ CONFIGS: dict[str, dict] = {
     "bronchopt": {"pipeline": {}},
     "bronchopt-1step": {"pipeline": dict(pose_steps=1)},
     "bronchopt-0step": {"pipeline": dict(pose_steps=0)},
+    "fov-detect": {"verifier": dict(fov="detect")},
     "nogate": {"verifier": dict(max_score=float("inf"))},
 }
 """name -> overrides: `refiner`, `hypotheses`, `verifier` dicts of field changes."""
@@ -175,13 +177,14 @@ def sweep(ds, pairs, names, depths, lines: list[str]) -> None:
                 walls.append(time.perf_counter() - t0 - res.timings.get("setup_s", 0.0))
                 t, r = _err(res.pose, T_gt)
                 t0_, r0_ = _err(pair.T_init, T_gt)
-                rows.append((pair.level, t, r, t <= 1.0 and r <= 0.05, (t > t0_ + 1.0) or (r > r0_ + 0.05)))
+                rows.append((pair.level, t, r, t <= 1.0 and r <= 0.05, (t > t0_ + 1.0) or (r > r0_ + 0.05),
+                             detect_fov_mask(case.image(pair.frame_id)) is not None))
             cells = []
-            for level in LEVELS + ("all",):
-                sel = [x for x in rows if level == "all" or x[0] == level]
+            for level in LEVELS + ("all", "fov"):  # fov: the frames with a detected field-of-view mask
+                sel = [x for x in rows if level == "all" or x[0] == level or (level == "fov" and x[5])]
                 if not sel:
                     continue
-                cells.append(f"{level} p{100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
+                cells.append(f"{level}{len(sel) if level == 'fov' else ''} p{100 * np.mean([x[3] for x in sel]):3.0f}% {np.mean([x[1] for x in sel]):.2f}/"
                              f"{np.mean([x[2] for x in sel]):.3f} w{100 * np.mean([x[4] for x in sel]):.1f}%")
             lines.append(f"  {name:24s} {depth:8s} " + " | ".join(cells)
                          + f" | median {1e3 * np.median(walls[1:] or walls):.0f} ms")

@@ -48,7 +48,7 @@ from bronchopt.anatomy.sdf import SDFGrid, sample_sdf
 from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
-from bronchopt.images import resize_mask, sample_depth
+from bronchopt.images import sample_depth
 from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.render.diff import DepthRenderer
@@ -254,17 +254,19 @@ def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: 
         raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
     valid = torch.isfinite(d) & (d > 0)
     h = max(1, int(round(size * camera.height / camera.width)))
-    m = None if mask is None else resize_mask(mask, (h, size))[None]
+    m = None
     if mask is not None:
         if tuple(np.shape(mask)) != (camera.height, camera.width):
             raise ValueError(f"mask must be {(camera.height, camera.width)}, got {tuple(np.shape(mask))}")
-        valid = valid & torch.as_tensor(np.asarray(mask, dtype=bool))
+        inside = torch.as_tensor(np.asarray(mask, dtype=bool))
+        valid = valid & inside
+        # the level's pixels whose samples lie wholly inside, as the target's are known (`sample_depth`)
+        m = inside[None] if (h, size) == tuple(d.shape) else sample_depth(torch.zeros_like(d), inside, (h, size))[1]
     d = torch.where(valid, d, torch.zeros_like(d))
     cam = camera.resized(size, h)
     if (h, size) == tuple(d.shape):
         return Level(cam, d[None], valid[None], m)
-    target, known = sample_depth(d, valid, (h, size))
-    return Level(cam, target, known if m is None else known & m, m)
+    return Level(cam, *sample_depth(d, valid, (h, size)), m)
 
 
 class Objective:

@@ -65,11 +65,16 @@ class VerifierConfig:
     """a frame whose grey level varies less than this (std, 0-255) carries no evidence."""
     dark_level: float = 8.0
     """a frame whose pixels are at most this (or at least 255 minus it) on 99 % carries no evidence."""
-    fov: str = "detect"
-    """where the scope's field of view comes from when the frame brings none (`Frame.fov_mask`, e.g.
-    from a sequence's calibrated `fov_radius_px`): `detect`, the black surround connected to the
-    border (`images.detect_fov_mask`); `off`, every pixel counts. Outside it the depth estimate is
-    meaningless, so no score, refiner loss or blank check looks there."""
+    fov: str = "off"
+    """the scope's field of view when the frame brings none (`Frame.fov_mask`, e.g. from a sequence's
+    calibrated `fov_radius_px`, is always used): `detect`, the black surround connected to the border
+    (`images.detect_fov_mask`); `off`, every pixel counts. Outside the field of view the depth
+    estimate is meaningless, and with a mask no score, refiner loss or blank check looks there. Off by
+    default: on the phantoms' randomised look (half the looks masked) `detect` lowered the mean error
+    of the masked frames (2.64 -> 2.36, 2.48 -> 2.37 mm on seeds 0, 1) but made 2-3 of their ~56
+    pairs worse than T_init where none were (`benchmarks/bench_search.py`, BENCHMARKS.md "Search,
+    latency and the field-of-view mask"): without the mask the junk outside inflates the score and
+    the evidence gate keeps T_init; with it the gate passes poses the poor estimate supports."""
 
     def __post_init__(self) -> None:
         if self.size is not None and self.size < 8:
