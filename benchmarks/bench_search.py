@@ -191,6 +191,27 @@ def sweep(ds, pairs, names, depths, lines: list[str]) -> None:
             print(lines[-1], flush=True)
 
 
+def time_frame(method, frame: Frame, case, T_init, camera, walls: list, stages: dict, keep: bool = True):
+    """`method.register(frame, case, T_init, camera)`; when `keep`, its wall time (per-case setup
+    excluded) joins `walls` and each stage's seconds join `stages[stage]`."""
+    t0 = time.perf_counter()
+    res = method.register(frame, case, T_init, camera)
+    wall = time.perf_counter() - t0 - res.timings.get("setup_s", 0.0)
+    if keep:
+        walls.append(wall)
+        for k, v in res.timings.items():
+            if k != "setup_s":
+                stages.setdefault(k, []).append(v)
+    return res
+
+
+def stage_summary(walls: list, stages: dict) -> tuple[float, str]:
+    """(median seconds per frame, "stage median ms (share of the median frame %), ...")."""
+    med = float(np.median(walls))
+    return med, ", ".join(f"{k[:-2]} {1e3 * np.median(v):.0f} ms ({100 * np.median(v) / med:.0f} %)"
+                          for k, v in stages.items())
+
+
 def latency(ds, pairs, names: list[str], lines: list[str]) -> None:
     """Per-frame wall time (median, per-case setup and the first frame excluded) of the registered
     methods `names`, one torch thread, with each stage's median and share of the median frame."""
@@ -202,19 +223,9 @@ def latency(ds, pairs, names: list[str], lines: list[str]) -> None:
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]
             frame = Frame(case.name, pair.frame_id, case.image(pair.frame_id))
-            t0 = time.perf_counter()
-            res = method.register(frame, case.anatomy(), pair.T_init, case.camera)
-            wall = time.perf_counter() - t0 - res.timings.get("setup_s", 0.0)
-            if i == 0:
-                continue
-            walls.append(wall)
-            for k, v in res.timings.items():
-                if k != "setup_s":
-                    stages.setdefault(k, []).append(v)
-        med = float(np.median(walls))
-        st = ", ".join(f"{k[:-2]} {1e3 * np.median(v):.0f} ({100 * np.median(v) / med:.0f} %)"
-                       for k, v in stages.items())
-        lines.append(f"  {name:16s} median {1e3 * med:.0f} ms/frame, mean {1e3 * np.mean(walls):.0f}; stage medians ms: {st}")
+            time_frame(method, frame, case.anatomy(), pair.T_init, case.camera, walls, stages, keep=i > 0)
+        med, st = stage_summary(walls, stages)
+        lines.append(f"  {name:16s} median {1e3 * med:.0f} ms/frame, mean {1e3 * np.mean(walls):.0f}; stage medians: {st}")
         print(lines[-1], flush=True)
 
 

@@ -39,6 +39,7 @@ from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_search import stage_summary, time_frame  # noqa: E402
 from common import machine_lines  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -238,18 +239,9 @@ def blank_and_latency(ds, pairs, methods: list[str], lines: list[str]) -> None:
             res = method.register(blank, case.anatomy(), pair.T_init, case.camera)
             dt, dr = _errors(res.pose, pair.T_init)
             kept.append(dt <= 0.05 and dr <= 0.05)
-            t0 = time.perf_counter()
-            res = method.register(Frame(case.name, pair.frame_id, rgb), case.anatomy(), pair.T_init, case.camera)
-            wall = time.perf_counter() - t0 - res.timings.get("setup_s", 0.0)
-            if i == 0:
-                continue
-            walls.append(wall)
-            for k, v in res.timings.items():
-                if k != "setup_s":
-                    stages.setdefault(k, []).append(v)
-        med = float(np.median(walls))
-        st = ", ".join(f"{k[:-2]} {1e3 * np.median(v):.0f} ms ({100 * np.median(v) / med:.0f} %)"
-                       for k, v in stages.items())
+            time_frame(method, Frame(case.name, pair.frame_id, rgb), case.anatomy(), pair.T_init, case.camera,
+                       walls, stages, keep=i > 0)
+        med, st = stage_summary(walls, stages)
         lines.append(f"  {name:16s} blank frames kept at T_init: {100 * np.mean(kept):.0f} % of {len(kept)}; "
                      f"latency {1e3 * med:.0f} ms/frame (1 thread): {st}")
         print(lines[-1], flush=True)

@@ -71,7 +71,7 @@ class VerifierConfig:
     (`images.detect_fov_mask`); `off`, every pixel counts. Outside the field of view the depth
     estimate is meaningless, and with a mask no score, refiner loss or blank check looks there. Off by
     default: on the phantoms' randomised look (half the looks masked) `detect` lowered the mean error
-    of the masked frames (2.64 -> 2.36, 2.48 -> 2.37 mm on seeds 0, 1) but made 2-3 of their ~56
+    of the masked frames (2.64 -> 2.16, 2.48 -> 2.27 mm on seeds 0, 1) but made 2-3 of their ~56
     pairs worse than T_init where none were (`benchmarks/bench_search.py`, BENCHMARKS.md "Search,
     latency and the field-of-view mask"): without the mask the junk outside inflates the score and
     the evidence gate keeps T_init; with it the gate passes poses the poor estimate supports."""
