@@ -31,8 +31,10 @@ hypotheses batched through one Embree call per step. The loop, `repeats` times:
 Every iterate is recorded (the trajectory: the starts, then each hypothesis's pose after every kept
 step; LM trial steps that were rejected are not iterates). At the end every recorded pose is scored
 at the finest size and the lowest-loss one is returned, so the result is never worse, by the refiner's
-own final-size loss, than any pose it visited — the initial pose included. Non-finite losses count as
-+inf and a non-finite step is never taken, so the result is always a finite pose.
+own final-size loss, than any pose it visited — the initial pose included (`select="visited"`; with
+`select="final"`, as in `RefinerConfig.search()`, only the initial pose and the finest level's
+iterates compete, whose losses are already known). Non-finite losses count as +inf and a non-finite
+step is never taken, so the result is always a finite pose.
 """
 
 from __future__ import annotations
