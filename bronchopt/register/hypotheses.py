@@ -129,6 +129,8 @@ class Hypotheses:
             p = self.graph.points[i]
             for axis in cfg.axes:
                 z = self.graph.tangents[i] if axis == "tangent" else z0
+                if np.linalg.norm(z) < 0.5:  # no tangent (repeated centerline points): no axis
+                    continue
                 base = _with_axis(p, z, x0)
                 for roll in cfg.rolls_rad:
                     out.append(base @ _rot_z(roll))

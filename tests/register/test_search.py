@@ -75,3 +75,14 @@ def test_decide_renders_only_the_unknown_scores(small_case, renderer, camera):
 def test_the_hypothesis_methods_use_the_search_refiner(name):
     assert VARIANTS[name]["config"] == RefinerConfig.search()
     assert RefinerConfig.search().prior_rot < RefinerConfig().prior_rot
+
+
+def test_centerline_points_without_a_tangent_give_no_hypothesis(small_case):
+    from bronchopt.register.hypotheses import Hypotheses
+
+    hyp = Hypotheses(small_case.tree)
+    T0 = centerline_poses(small_case, n=1, seed=47)[0]
+    before = hyp.candidates(T0)
+    hyp.graph.tangents[:] = 0.0  # as repeated points give (ATM_001 has some)
+    assert np.isfinite(before).all() and len(before) > 0
+    assert len(hyp.candidates(T0)) == 0
