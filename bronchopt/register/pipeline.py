@@ -65,7 +65,7 @@ from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
 from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
-from bronchopt.register.verify import Evidence, VerifierConfig
+from bronchopt.register.verify import VerifierConfig
 
 __all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "shipped_pipeline", "variant"]
 
@@ -80,7 +80,8 @@ class PipelineConfig:
             refiner's own schedule repeats within one call.
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
-        refiner: the refiner's settings (j = its steps).
+        refiner: the refiner's settings (j = its steps); default `RefinerConfig.search()`, the
+            refiner of `diffrend-best`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
@@ -89,7 +90,7 @@ class PipelineConfig:
     rounds: int = 1
     pose_steps: int | None = None
     refine: bool = True
-    refiner: RefinerConfig = field(default_factory=RefinerConfig)
+    refiner: RefinerConfig = field(default_factory=RefinerConfig.search)
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
@@ -155,35 +156,47 @@ class BronchOptPipeline:
         timer = Timer(setup_s=setup_s)
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
-        with timer("encode_frame_s"):
-            F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
+        head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
+        if head:
+            with timer("encode_frame_s"):
+                F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
         with timer("depth_s"):
-            evidence = Evidence(self.depth(frame, camera), T_init, frame.rgb)
+            evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
         if not parts.verifier.has_evidence(evidence):
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
 
-        T, trajectory = T_init, [T_init]
+        # every score is computed once: the refiner's own losses where they are the verifier's, and
+        # each decision's scores carried to the next (`Verifier.decide(known=...)`)
+        T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
         for k in range(cfg.rounds):
-            with timer("render_s"):
-                d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
-            with timer("encode_depth_s"):
-                F_d = self.encoder(depth_to_input(d_k)).features
-            with timer("pose_s"):
-                it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
-                steps = [p[0].numpy().copy() for p in it.poses]
-            candidates = [T, *steps]
+            steps = []
+            if head:
+                with timer("render_s"):
+                    d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
+                with timer("encode_depth_s"):
+                    F_d = self.encoder(depth_to_input(d_k)).features
+                with timer("pose_s"):
+                    it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
+                    steps = [p[0].numpy().copy() for p in it.poses]
+            candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:
                 with timer("refine_s"):
-                    start = steps[-1] if steps else T
-                    R, visited, _ = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
-                candidates += list(parts.candidates(R, visited))
-                trajectory += list(visited[1:])
+                    start = steps[-1] if steps else T  # candidates[len(steps)]
+                    result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
+                C, kn = parts.candidates(result)
+                if parts.scores_are_losses:
+                    known[len(steps)] = result.losses[0]
+                candidates += list(C)
+                known += list(kn)
+                trajectory += list(result.trajectory[1:])
             with timer("verify_s"):
-                T = parts.verifier.decide(np.stack(candidates), evidence, camera).pose
+                d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known))
+            T, s_T = d.pose, d.scores[d.index]
+            s_init = d.scores[0] if k == 0 else s_init
         with timer("verify_s"):
-            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera)
+            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]))
         if not np.array_equal(trajectory[-1], decision.pose):
             trajectory.append(decision.pose)
         return RegistrationResult(pose=decision.pose, trajectory=np.stack(trajectory), timings=timer.seconds,

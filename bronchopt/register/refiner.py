@@ -31,8 +31,10 @@ hypotheses batched through one Embree call per step. The loop, `repeats` times:
 Every iterate is recorded (the trajectory: the starts, then each hypothesis's pose after every kept
 step; LM trial steps that were rejected are not iterates). At the end every recorded pose is scored
 at the finest size and the lowest-loss one is returned, so the result is never worse, by the refiner's
-own final-size loss, than any pose it visited — the initial pose included. Non-finite losses count as
-+inf and a non-finite step is never taken, so the result is always a finite pose.
+own final-size loss, than any pose it visited — the initial pose included (`select="visited"`; with
+`select="final"`, as in `RefinerConfig.search()`, only the initial pose and the finest level's
+iterates compete, whose losses are already known). Non-finite losses count as +inf and a non-finite
+step is never taken, so the result is always a finite pose.
 """
 
 from __future__ import annotations
@@ -135,6 +137,11 @@ class RefinerConfig:
     (4 starts per angle), besides the initial pose itself."""
     keep_starts: int = 1
     """hypotheses carried past the first level, best first (0: all)."""
+    select: Literal["visited", "final"] = "visited"
+    """which poses the result is picked from by the finest-level loss: `visited`, every iterate (the
+    coarse levels' are scored at the finest size at the end: ~60-150 renders); `final`, the initial
+    pose and the finest level's iterates, its starts included (their losses are known there: one
+    render at the end). On the phantoms `final` gave the same or lower errors (`RefinerConfig.search`)."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -157,6 +164,22 @@ class RefinerConfig:
                     start_angles_rad=(), keep_starts=0)
         return cls(**{**base, **overrides})
 
+    @classmethod
+    def search(cls, **overrides) -> "RefinerConfig":
+        """The refiner when the anatomy-aware hypotheses join its starts (`diffrend-best`,
+        `diffrend-oracle`, the pipeline): the default with the rotation prior at 0.02 instead of 0.1.
+        With hypotheses up to 0.6 rad from T_init, 0.1 outweighed the depth term (0.1 theta^2 = 0.016
+        at 0.4 rad, against depth losses of 0.001-0.003 between the right and a wrong basin): after the
+        first level it kept the chain nearest T_init's rotation instead of the right one, and pulled it
+        back, so with the true depth only 62-70 % of the phantoms' hard pairs ended within 1 mm & 0.05
+        rad. 0.02 reaches 88 % on two phantom benchmarks and, with the estimate, lowers the mean errors
+        at the same share made worse; 0.01 made more pairs worse, 0 many more (13 %). It picks its
+        result among the finest level's iterates and T_init (`select="final"`), not every iterate,
+        and turns T_init by +-0.25 rad only (5 rotation starts, not 9: with the hypotheses the 0.5 rad
+        ones never won on the phantoms; dropping all rotation starts made more pairs worse).
+        (`benchmarks/bench_search.py`, BENCHMARKS.md "Search, latency and the field-of-view mask".)"""
+        return cls(**{"prior_rot": 0.02, "select": "final", "start_angles_rad": (0.25,), **overrides})
+
     def with_(self, **changes) -> "RefinerConfig":
         return replace(self, **changes)
 
@@ -170,7 +193,8 @@ class RefineResult:
         trajectory: (N, 4, 4) float64 every pose visited, the initial pose first and `pose` last (it is
             repeated at the end when it was visited earlier).
         losses: (N,) float64 the refiner's loss of each trajectory pose at the finest size (inf where
-            not finite).
+            not finite; NaN where not scored, with `select="final"`); `losses[0]` is the initial pose's,
+            `losses[-1]` the result's.
         timings: stage -> seconds: `cast_s` (Embree), `optimise_s` (torch steps, cast excluded),
             `select_s` (scoring the trajectory at the finest size, cast included).
     """
@@ -189,6 +213,7 @@ class Level:
     camera: Camera
     target: torch.Tensor  # (1, h, w) float32, 0 where unknown
     target_valid: torch.Tensor  # (1, h, w) bool
+    mask: torch.Tensor | None = None  # (1, h, w) bool, the pixels compared (the field of view); None: all
 
 
 @dataclass
@@ -220,19 +245,30 @@ class Scene:
         return cls(renderer, grid, world_to_index, 0.1 * float(np.linalg.norm(sdf.affine[:3, :3], axis=0).min()))
 
 
-def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: int) -> Level:
-    """The target depth `(H, W)` (positive where known; 0 or non-finite: unknown) at `size` px wide."""
+def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: int,
+                 mask: np.ndarray | torch.Tensor | None = None) -> Level:
+    """The target depth `(H, W)` (positive where known; 0 or non-finite: unknown) at `size` px wide.
+    `mask (H, W)` bool: the pixels to compare (the scope's field of view; None: all). Outside it
+    neither the target nor a render counts: such a pixel is neither compared nor charged as a miss."""
     d = torch.as_tensor(np.asarray(target_depth) if not isinstance(target_depth, torch.Tensor)
                         else target_depth).to(torch.float32)
     if d.shape != (camera.height, camera.width):
         raise ValueError(f"target depth must be {(camera.height, camera.width)}, got {tuple(d.shape)}")
     valid = torch.isfinite(d) & (d > 0)
-    d = torch.where(valid, d, torch.zeros_like(d))
     h = max(1, int(round(size * camera.height / camera.width)))
+    m = None
+    if mask is not None:
+        if tuple(np.shape(mask)) != (camera.height, camera.width):
+            raise ValueError(f"mask must be {(camera.height, camera.width)}, got {tuple(np.shape(mask))}")
+        inside = torch.as_tensor(np.asarray(mask, dtype=bool))
+        valid = valid & inside
+        # the level's pixels whose samples lie wholly inside, as the target's are known (`sample_depth`)
+        m = inside[None] if (h, size) == tuple(d.shape) else sample_depth(torch.zeros_like(d), inside, (h, size))[1]
+    d = torch.where(valid, d, torch.zeros_like(d))
     cam = camera.resized(size, h)
     if (h, size) == tuple(d.shape):
-        return Level(cam, d[None], valid[None])
-    return Level(cam, *sample_depth(d, valid, (h, size)))
+        return Level(cam, d[None], valid[None], m)
+    return Level(cam, *sample_depth(d, valid, (h, size)), m)
 
 
 class Objective:
@@ -271,7 +307,7 @@ class Objective:
         tri = self._cast(T)
         with torch.no_grad():
             dr = self.scene.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
-            render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
+            render = self._render_cost(dr.depth, self._in_view(dr.valid)).to(torch.float64)
             if with_model:
                 s, grad_s = self._sdf_gradient(T)
             else:
@@ -281,7 +317,7 @@ class Objective:
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
                 return _Eval(cost)
-            grad, hess = self._render_model(dr)
+            grad, hess = self._render_model(dr, self._in_view(dr.valid))
             self.add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so
             # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
@@ -295,7 +331,7 @@ class Objective:
         cfg = self.config
         tri = self._cast(T)
         dr = self.scene.renderer.reintersect(T.to(torch.float32), self.level.camera, tri)
-        render = self._render_cost(dr.depth, dr.valid).to(torch.float64)
+        render = self._render_cost(dr.depth, self._in_view(dr.valid)).to(torch.float64)
         return (cfg.lambda_r * render + cfg.lambda_s * sdf_loss(self._sdf_value(T), cfg.sdf)
                 + self.prior(T))
 
@@ -377,12 +413,16 @@ class Objective:
         s = sample_sdf(T[:, None, :3, 3] + offsets, self.scene.sdf, self.scene.world_to_index)
         return s[:, 0], (s[:, 1:4] - s[:, 4:7]) / (2 * h)
 
-    def _render_model(self, dr) -> tuple[torch.Tensor, torch.Tensor]:
+    def _in_view(self, valid: torch.Tensor) -> torch.Tensor:
+        """Rendered hits `(B, h, w)` restricted to the level's field of view (if it has one)."""
+        return valid if self.level.mask is None else valid & self.level.mask
+
+    def _render_model(self, dr, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
         with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
         cfg, level = self.config, self.level
         B = dr.depth.shape[0]
-        r, common, union = logdepth_residual(dr.depth, dr.valid, level.target, level.target_valid)
+        r, common, union = logdepth_residual(dr.depth, valid, level.target, level.target_valid)
         cm = common.to(r.dtype)
         J = dr.jacobian / torch.where(common, dr.depth, torch.ones_like(dr.depth))[..., None]
         J = (J - (_masked_mean_vec(J, cm))[:, None, None]) * cm[..., None]
@@ -497,23 +537,25 @@ class Refiner:
         cfg = self.config
         level = target_level(target_depth, camera, cfg.sizes[-1] if size is None else size)
         li = len(cfg.sizes) - 1 if level_index is None else level_index
-        return Objective(self.scene, cfg, level, _as_pose(T_init), self._prior_at(li), clock)
+        return Objective(self.scene, cfg, level, _as_pose(T_init), self.prior_at(li), clock)
 
     def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
-               camera: Camera, starts: np.ndarray | torch.Tensor | None = None) -> RefineResult:
+               camera: Camera, starts: np.ndarray | torch.Tensor | None = None,
+               mask: np.ndarray | torch.Tensor | None = None) -> RefineResult:
         """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
 
         `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
         depth); 0 or non-finite values mark unknown pixels. `starts (S, 4, 4)`: extra starting poses
         (e.g. hypotheses) after the config's rotations of `T_init`; the prior and the trust region
-        still refer to `T_init`.
+        still refer to `T_init`. `mask (H, W)` bool: the pixels compared (the scope's field of view;
+        None: all).
         """
         cfg = self.config
         t_start = time.perf_counter()
         clock = CastClock()
         T0 = _as_pose(T_init)
-        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size), T0, self._prior_at(li), clock)
-                      for li, size in enumerate(cfg.sizes)]
+        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size, mask), T0, self.prior_at(li),
+                                clock) for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
         T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
@@ -526,7 +568,9 @@ class Refiner:
             for li, (objective, n_steps) in enumerate(zip(objectives, cfg.steps)):
                 first = k == 0 and li == 0  # only the first level records its starting poses
                 at_final = objective.level.camera == final.level.camera
-                T, cost = step(objective, T, n_steps, lambda p, c, f=at_final: visited.add(p, c, f), first)
+                # (select="final") the finest level records its starts too: their loss comes free
+                record_start = first or (cfg.select == "final" and at_final)
+                T, cost = step(objective, T, n_steps, lambda p, c, f=at_final: visited.add(p, c, f), record_start)
                 if first and cfg.keep_starts and T.shape[0] > cfg.keep_starts:
                     T = T[torch.argsort(cost)[: cfg.keep_starts]]
         t_opt = time.perf_counter()
@@ -534,13 +578,24 @@ class Refiner:
 
         poses, losses = visited.poses(), visited.losses()
         unknown = torch.isnan(losses)
-        if unknown.any():
-            losses[unknown] = final.cost(poses[unknown])
-        best = int(torch.argmin(losses))  # the first minimum: the initial pose wins ties
+        if cfg.select == "visited":
+            if unknown.any():
+                losses[unknown] = final.cost(poses[unknown])
+            pool, pool_losses = poses, losses
+        else:  # the initial pose (scored now), then the finest-level iterates: the initial pose wins ties
+            pool = torch.cat([poses[:1], poses[~unknown]])
+            pool_losses = torch.cat([final.cost(poses[:1]), losses[~unknown]])
+        best = int(torch.argmin(pool_losses))  # the first minimum: the initial pose wins ties
         traj, loss_np = poses.numpy(), losses.numpy()
-        if best != len(traj) - 1:
-            traj = np.concatenate([traj, traj[best:best + 1]])
-            loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        if cfg.select == "visited":
+            if best != len(traj) - 1:
+                traj = np.concatenate([traj, traj[best:best + 1]])
+                loss_np = np.concatenate([loss_np, loss_np[best:best + 1]])
+        else:
+            loss_np[0] = float(pool_losses[0])  # the initial pose (the first start)
+            if not (best == len(pool) - 1 and not unknown[-1]):
+                traj = np.concatenate([traj, pool[best:best + 1].numpy()])
+                loss_np = np.concatenate([loss_np, pool_losses[best:best + 1].numpy()])
         t_end = time.perf_counter()
         timings = {"cast_s": clock.seconds, "optimise_s": (t_opt - t_start) - cast_opt,
                    "select_s": t_end - t_opt}
@@ -556,7 +611,8 @@ class Refiner:
         T = T[None] if T.ndim == 2 else T
         return self.objective(target_depth, camera, T[0] if T_init is None else T_init, size).cost(T).numpy()
 
-    def _prior_at(self, level_index: int) -> bool:
+    def prior_at(self, level_index: int) -> bool:
+        """Whether the tracker prior is part of the loss at level `level_index`."""
         cfg = self.config
         on = cfg.prior_levels == "all" or level_index < len(cfg.sizes) - 1
         return on and (cfg.prior_rot > 0 or cfg.prior_trans > 0)
