@@ -59,7 +59,12 @@ class TrackingConfig:
     reported a confidence) 3.17 / 2.46 / 2.62 (ph100 before the verifier's evidence gate, the demo with
     it; the final figures with both are in BENCHMARKS.md)."""
     reanchor_after: int = 5
-    """this many rejected frames in a row re-anchor the next frame to the tracker."""
+    """this many rejected frames in a row (of the kinds `reanchor_counts` names) re-anchor the next frame
+    to the tracker."""
+    reanchor_counts: Literal["all", "implausible"] = "all"
+    """which rejections count towards `reanchor_after`: `all` (session 1), or only the `implausible`
+    ones (outside the lumen, step too large, far from the tracker): a low-confidence frame keeps its
+    prior without counting, since a prior the frame cannot improve is no sign that it drifted."""
     max_step_mm: float = 3.0
     """largest accepted correction of the prior's camera centre (mm) on a non-anchored frame."""
     max_step_rad: float = 0.15
@@ -84,6 +89,10 @@ class TrackingConfig:
     0.049 rad), so it is the default."""
     smoothing_gain: float = 0.3
     """0 = no smoothing, 1 = the prior only."""
+    lumen_margin_mm: float | None = 1.0
+    """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
+    centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
+    gradient until it is (`into_lumen`; orientation kept). None: off (session 1)."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -91,6 +100,8 @@ class TrackingConfig:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
+        if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
+            raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
 
 
 def prior_pose(T_prev: np.ndarray, E_prev: np.ndarray, E_cur: np.ndarray) -> np.ndarray:
@@ -103,6 +114,30 @@ def blend_toward(T: np.ndarray, T_target: np.ndarray, gain: float) -> np.ndarray
     """`T · exp(gain · log(T^-1 · T_target))` (4, 4): the SE(3) geodesic from T (gain 0) to T_target (1)."""
     Tt, Tg = torch.as_tensor(T, dtype=torch.float64), torch.as_tensor(T_target, dtype=torch.float64)
     return compose(Tt, se3_exp(gain * se3_log(compose(inverse(Tt), Tg)))).numpy()
+
+
+def into_lumen(T: np.ndarray, sdf, margin_mm: float, iterations: int = 4, h_mm: float = 0.25) -> np.ndarray:
+    """Pose T (4, 4) with its camera centre moved into the lumen to at least `margin_mm` from the wall.
+
+    A centre c with `s = SDF(c) > -margin_mm` steps along the SDF's unit gradient g (central
+    differences, `h_mm`) by `c <- c - (s + margin_mm) g`, at most `iterations` times; the rotation is
+    kept. A centre already deep enough, or one where the gradient vanishes, is returned unchanged.
+    `sdf`: the case's `SDFGrid` (mm, negative inside)."""
+    T = np.array(T, dtype=np.float64)
+    c = T[:3, 3].copy()
+    offsets = h_mm * np.concatenate([np.eye(3), -np.eye(3)])
+    for _ in range(iterations):
+        s = float(sdf.sample(c))
+        if s <= -margin_mm:
+            break
+        v = sdf.sample(c + offsets)
+        g = (v[:3] - v[3:]) / (2 * h_mm)
+        n = float(np.linalg.norm(g))
+        if not n > 1e-6:
+            break
+        c = c - (s + margin_mm) * g / n
+    T[:3, 3] = c
+    return T
 
 
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
@@ -152,6 +187,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         prior = tracker[k].copy() if anchored else prior_pose(records[-1].pose, tracker[k - 1], tracker[k])
         if not anchored and _implausible(prior, tracker[k], config):
             anchored, prior, rejected_run = True, tracker[k].copy(), 0
+        if config.lumen_margin_mm is not None:
+            prior = into_lumen(prior, case.sdf, config.lumen_margin_mm)
         t0 = time.perf_counter()
         rgb = frames(k)
         t1 = time.perf_counter()
@@ -179,7 +216,10 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             rejected_run = 0
         else:
             pose = prior
-            rejected_run += 1
+            if config.reanchor_counts == "all" or reason != "low confidence":
+                rejected_run += 1
+        if config.lumen_margin_mm is not None:
+            pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
         timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
         records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
                                    confidence=conf, accepted=accepted, anchored=anchored, reason=reason,

@@ -1,0 +1,111 @@
+"""Tracking, session 2 (issue 10): what each part of the track loop buys, on phantom sequences only.
+
+    .venv/bin/python benchmarks/bench_track_prior.py --work out/track_prior [--variants NAME ...]
+        [--sequences ph100:1:15 ph100:7:15 phantom0:0:10] [--cases-root out]
+
+Each sequence `CASE:SEED:FPS` (10 s; `CASE` a prepared phantom under `--cases-root`) is simulated once
+into `--work` and reused. Each variant (`VARIANTS`: a `TrackingConfig` override, or a method) is tracked
+on every sequence with the default method on one torch thread, and the rows give ATE RMSE / mean, max,
+mean rotation error, in-lumen and branch rates, the share of frames worse than the tracker's own pose
+(by more than 0.1 mm), accepted share and frames/s, with the per-stage ms. ATM_001 is never used here.
+Raw results: benchmarks/results/track_prior.txt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines, write_results  # noqa: E402
+
+from bronchopt.eval.metrics import translation_error_mm  # noqa: E402
+from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
+from bronchopt.register.base import make_method  # noqa: E402
+from bronchopt.register.tracking import DEFAULT_METHOD, TrackingConfig, track_frames  # noqa: E402
+from bronchopt.sequence.io import read_sequence  # noqa: E402
+from bronchopt.sequence.simulate import SequenceConfig, simulate_sequence  # noqa: E402
+
+# name -> (method name, TrackingConfig overrides)
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "default": (DEFAULT_METHOD, {}),
+    "session1": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
+    "no-smoothing": (DEFAULT_METHOD, {"smoothing": "none"}),
+    "lumen-0.5": (DEFAULT_METHOD, {"lumen_margin_mm": 0.5}),
+    "lumen-1.0": (DEFAULT_METHOD, {"lumen_margin_mm": 1.0}),
+    "lumen-1.5": (DEFAULT_METHOD, {"lumen_margin_mm": 1.5}),
+    "reanchor-implausible": (DEFAULT_METHOD, {"reanchor_counts": "implausible"}),
+    "reanchor-15": (DEFAULT_METHOD, {"reanchor_after": 15}),
+    "mc0-implausible": (DEFAULT_METHOD, {"min_confidence": 0.0, "reanchor_counts": "implausible"}),
+}
+
+
+def _parse_sequence(spec: str) -> tuple[str, int, float, float]:
+    """`CASE:SEED:FPS[:DIVERGENCE_MM]`."""
+    case, seed, fps, *div = spec.split(":")
+    return case, int(seed), float(fps), float(div[0]) if div else 0.0
+
+
+def run_variant(seq, case, method_name: str, overrides: dict) -> tuple[list, float]:
+    method = make_method(method_name)
+    t0 = time.perf_counter()
+    records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, method, method_name,
+                           TrackingConfig(**overrides))
+    return records, time.perf_counter() - t0
+
+
+def row(label: str, seq, case, records) -> str:
+    P = np.stack([r.pose for r in records])
+    m = trajectory_metrics(P, seq.gt, seq.times, case.sdf, case.tree, seq.target)
+    k = trajectory_metrics(seq.tracker, seq.gt, seq.times, case.sdf, case.tree, seq.target)
+    worse = np.mean(translation_error_mm(P, seq.gt) > translation_error_mm(seq.tracker, seq.gt) + 0.1)
+    rest = records[1:]
+    ms = float(np.mean([r.ms for r in rest]))
+    stages: dict[str, float] = {}
+    for r in rest:
+        for key, v in r.timings.items():
+            stages[key] = stages.get(key, 0.0) + 1000.0 * v / len(rest)
+    st = ", ".join(f"{a[:-2] if a.endswith('_s') else a} {b:.1f}" for a, b in stages.items())
+    acc = np.mean([r.accepted for r in records])
+    return (f"| {label} | {k['ate_mm']['rmse']:.2f} | {m['ate_mm']['rmse']:.2f} / {m['ate_mm']['mean']:.2f} | "
+            f"{m['ate_mm']['max']:.2f} | {m['rot_rad']['mean']:.3f} | {100 * m['in_lumen']:.1f} | "
+            f"{100 * m['branch_rate']:.1f} | {100 * worse:.1f} | {100 * acc:.0f} | {1000.0 / ms:.1f} | {st} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, required=True, help="folder for the simulated sequences (reused)")
+    ap.add_argument("--cases-root", type=Path, default=Path("out"), help="folder holding the prepared phantoms")
+    ap.add_argument("--sequences", nargs="+", default=["ph100:1:15", "ph100:7:15", "phantom0:0:10"])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_prior.txt"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    lines = machine_lines() + ["", "| sequence / variant | tracker ATE mm | ATE RMSE / mean mm | max mm | rot rad | "
+                                   "in-lumen % | branch % | worse than tracker % | accepted % | fps | ms per stage |",
+                               "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for spec in args.sequences:
+        case_name, seed, fps, div = _parse_sequence(spec)
+        name_seq = f"{case_name} s{seed} {fps:g} fps" + (f" div {div:g}" if div else "")
+        seq_dir = args.work / name_seq.replace(" ", "_")
+        if not (seq_dir / "sequence.json").is_file():
+            simulate_sequence(args.cases_root / case_name, seq_dir, SequenceConfig(
+                seed=seed, seconds=args.seconds, fps=fps, divergence_mm=div), progress=False)
+        seq = read_sequence(seq_dir)
+        case = seq.case()
+        for name in args.variants:
+            method_name, overrides = VARIANTS[name]
+            records, _ = run_variant(seq, case, method_name, overrides)
+            lines.append(row(f"{name_seq} / {name}", seq, case, records))
+            print(lines[-1], flush=True)
+    write_results("\n".join(lines) + "\n", args.out)
+
+
+if __name__ == "__main__":
+    main()
