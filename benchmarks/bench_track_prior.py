@@ -27,21 +27,31 @@ from common import machine_lines, write_results  # noqa: E402
 from bronchopt.eval.metrics import translation_error_mm  # noqa: E402
 from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
 from bronchopt.register.base import make_method  # noqa: E402
-from bronchopt.register.tracking import DEFAULT_METHOD, TrackingConfig, track_frames  # noqa: E402
+from bronchopt.register.tracking import DEFAULT_METHOD, TrackingConfig, track_frames, track_refiner  # noqa: E402
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 from bronchopt.sequence.simulate import SequenceConfig, simulate_sequence  # noqa: E402
 
-# name -> (method name, TrackingConfig overrides)
-VARIANTS: dict[str, tuple[str, dict]] = {
+def _refiner(**overrides):
+    """A `track_refiner` variant (RefinerConfig overrides) as a method factory."""
+    def factory():
+        return track_refiner(**overrides)
+    factory.__name__ = "track-refiner " + " ".join(f"{k}={v}" for k, v in overrides.items())
+    return factory
+
+
+# name -> (method name or factory, TrackingConfig overrides of the defaults)
+VARIANTS: dict[str, tuple] = {
     "default": (DEFAULT_METHOD, {}),
-    "session1": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
+    "session1": (DEFAULT_METHOD, {"min_confidence": 0.1, "anchor_axial_gain": 1.0, "lumen_margin_mm": None}),
+    "no-lumen": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
+    "no-anchor-axial": (DEFAULT_METHOD, {"anchor_axial_gain": 1.0}),
+    "min-confidence-0.1": (DEFAULT_METHOD, {"min_confidence": 0.1}),
     "no-smoothing": (DEFAULT_METHOD, {"smoothing": "none"}),
-    "lumen-0.5": (DEFAULT_METHOD, {"lumen_margin_mm": 0.5}),
-    "lumen-1.0": (DEFAULT_METHOD, {"lumen_margin_mm": 1.0}),
-    "lumen-1.5": (DEFAULT_METHOD, {"lumen_margin_mm": 1.5}),
-    "reanchor-implausible": (DEFAULT_METHOD, {"reanchor_counts": "implausible"}),
-    "reanchor-15": (DEFAULT_METHOD, {"reanchor_after": 15}),
-    "mc0-implausible": (DEFAULT_METHOD, {"min_confidence": 0.0, "reanchor_counts": "implausible"}),
+    "steps-2-3": (_refiner(steps=(2, 3)), {}),
+    "steps-3-2": (_refiner(steps=(3, 2)), {}),
+    "steps-2-2": (_refiner(steps=(2, 2)), {}),
+    "sizes-24-48": (_refiner(sizes=(24, 48)), {}),
+    "diffrend-best": ("diffrend-best", {}),
 }
 
 
@@ -51,8 +61,10 @@ def _parse_sequence(spec: str) -> tuple[str, int, float, float]:
     return case, int(seed), float(fps), float(div[0]) if div else 0.0
 
 
-def run_variant(seq, case, method_name: str, overrides: dict) -> tuple[list, float]:
-    method = make_method(method_name)
+def run_variant(seq, case, method_name, overrides: dict) -> tuple[list, float]:
+    """`method_name`: a registered method, or a factory of one (a `track_refiner` variant)."""
+    method = method_name() if callable(method_name) else make_method(method_name)
+    method_name = getattr(method_name, "__name__", method_name)
     t0 = time.perf_counter()
     records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, method, method_name,
                            TrackingConfig(**overrides))

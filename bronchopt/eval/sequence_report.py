@@ -10,7 +10,7 @@
     overlay.mp4      per frame: the image with iso-depth contours of the airway rendered at the tracker
                      pose (red) and at the corrected pose (green), beside the scale-invariant error map
                      `g - mean(g)`, `g = log d(corrected) - log d_est` (blue: rendered too near, red: too
-                     far), as in the paper's qualitative figure
+                     far), as in the paper's qualitative figure; a legend names the contour colours
     trajectory.png   the centerline tree with the ground truth (if known), tracker and corrected paths
     errors.png       translation and rotation error over time (with ground truth), else the confidence
     corrected.mrk.json, tracker.mrk.json, gt.mrk.json   the trajectories as 3D Slicer curves (RAS,
@@ -74,14 +74,40 @@ def error_map_rgb(g: np.ndarray, limit: float = 0.5) -> np.ndarray:
     return rgb
 
 
+_LEGEND_MIN_WIDTH = 120
+"""frames narrower than this (px) get no legend (it would hide the picture)."""
+
+
+def draw_legend(img: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 `img` with a small legend in its top-left corner, on a dark box: a red swatch
+    "tracker" and a green one "corrected" (the contour colours). Unchanged below `_LEGEND_MIN_WIDTH`."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    if img.shape[1] < _LEGEND_MIN_WIDTH:
+        return img
+    pil = Image.fromarray(np.ascontiguousarray(img))
+    draw = ImageDraw.Draw(pil)
+    font = ImageFont.load_default()
+    rows = (("tracker", _RED), ("corrected", _GREEN))
+    line = 11
+    width = 14 + max(int(draw.textlength(text, font=font)) for text, _ in rows) + 4
+    draw.rectangle((1, 1, 1 + width, 3 + line * len(rows)), fill=(0, 0, 0))
+    for i, (text, colour) in enumerate(rows):
+        y = 3 + i * line
+        draw.rectangle((4, y + 3, 12, y + 5), fill=tuple(int(c) for c in colour))
+        draw.text((15, y - 1), text, fill=tuple(int(c) for c in colour), font=font)
+    return np.asarray(pil)
+
+
 def overlay_frame(rgb: np.ndarray, d_tracker: np.ndarray, d_corrected: np.ndarray, d_est: np.ndarray) -> np.ndarray:
-    """(H, 2W, 3) uint8: the frame with the tracker (red) and corrected (green) contours | the SI error map."""
+    """(H, 2W, 3) uint8: the frame with the tracker (red) and corrected (green) contours and their
+    legend (`draw_legend`) | the SI error map."""
     valid = d_corrected[d_corrected > 0]
     levels = np.quantile(valid, _CONTOUR_QUANTILES) if valid.size else []
     left = rgb.copy()
     left[contour_mask(d_tracker, levels)] = _RED
     left[contour_mask(d_corrected, levels)] = _GREEN
-    return np.concatenate([left, error_map_rgb(si_error_map(d_corrected, d_est))], axis=1)
+    return np.concatenate([draw_legend(left), error_map_rgb(si_error_map(d_corrected, d_est))], axis=1)
 
 
 # --- the report pass -------------------------------------------------------------------------------

@@ -11,7 +11,9 @@ The first frame and every re-anchor start from the tracker pose itself (`T_prior
 where the tracker's whole registration error may have to be undone), and it lies within the tracker's
 error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose). A rejected frame keeps
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
-make the frame start from the tracker again.
+make the frame start from the tracker again. On an anchored frame the correction along the airway's
+axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
 `T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
@@ -49,22 +51,17 @@ DEFAULT_METHOD = "track-refiner"
 class TrackingConfig:
     """Settings of the track loop (module docstring). Chosen on phantom sequences only."""
 
-    min_confidence: float = 0.1
+    min_confidence: float = 0.0
     """a result with confidence below this keeps the prior (NaN confidence is accepted). The verifier's
-    confidence is 0 when it keeps the prior and `1 - exp(-gain / noise)` otherwise. Chosen on three
-    phantom sequences (ph100 seeds 1 and 7 at 15 fps, the demo's phantom 0 at 10 fps;
-    `benchmarks/results/track_confidence.txt`) by the rule "never worse than the tracker on any of them,
-    then the lowest mean ATE": 0.05 gave 1.10 / 1.05 / 4.52 mm (the demo worse than its 4.09 mm
-    tracker), 0.1 gave 1.15 / 1.07 / 2.50, 0.2 gave 3.29 / 1.13 / 2.55, 0.5 (chosen before the verifier
-    reported a confidence) 3.17 / 2.46 / 2.62 (ph100 before the verifier's evidence gate, the demo with
-    it; the final figures with both are in BENCHMARKS.md)."""
+    confidence is 0 when it keeps the prior (the result is then the prior itself) and
+    `1 - exp(-gain / noise)` otherwise. Session 1 chose 0.1 on three phantom sequences (ph100 seeds 1
+    and 7, the demo's phantom 0; `benchmarks/results/track_confidence.txt`): at 0 or 0.05 the demo's bad
+    trachea anchor (see `anchor_axial_gain`) was kept, and 0.1 let the frames after it re-anchor. With
+    the anchor's axial step damped, 0 pays on all five phantom sequences of session 2 (mean ATE 1.16 mm
+    against 1.45): a small gain is no sign that the prior drifted, and re-anchoring to the tracker after
+    `reanchor_after` such frames threw the correction away (BENCHMARKS.md "Tracking, session 2")."""
     reanchor_after: int = 5
-    """this many rejected frames in a row (of the kinds `reanchor_counts` names) re-anchor the next frame
-    to the tracker."""
-    reanchor_counts: Literal["all", "implausible"] = "all"
-    """which rejections count towards `reanchor_after`: `all` (session 1), or only the `implausible`
-    ones (outside the lumen, step too large, far from the tracker): a low-confidence frame keeps its
-    prior without counting, since a prior the frame cannot improve is no sign that it drifted."""
+    """this many rejected frames in a row re-anchor the next frame to the tracker."""
     max_step_mm: float = 3.0
     """largest accepted correction of the prior's camera centre (mm) on a non-anchored frame."""
     max_step_rad: float = 0.15
@@ -89,6 +86,14 @@ class TrackingConfig:
     0.049 rad), so it is the default."""
     smoothing_gain: float = 0.3
     """0 = no smoothing, 1 = the prior only."""
+    anchor_axial_gain: float = 0.0
+    """share of an anchored frame's correction along the airway's axis (the tangent of the centerline
+    nearest the prior's camera centre) that is kept; the correction across the axis and the rotation
+    are kept whole. In a tube the depth hardly fixes the position along the axis, and an anchor's
+    large step can run along it (the demo's trachea: 5 -> 10 mm); the following frames then correct
+    the axial error in small, blended steps where the anatomy shows it (near carinas). 1: off
+    (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
+    ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -100,6 +105,8 @@ class TrackingConfig:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
+        if not 0.0 <= self.anchor_axial_gain <= 1.0:
+            raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
         if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
             raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
 
@@ -137,6 +144,40 @@ def into_lumen(T: np.ndarray, sdf, margin_mm: float, iterations: int = 4, h_mm: 
             break
         c = c - (s + margin_mm) * g / n
     T[:3, 3] = c
+    return T
+
+
+class CenterlineAxes:
+    """Unit tangents of a case's centerline, looked up at the nearest centerline point.
+
+    Args:
+        tree: the case's `AirwayTree` (world mm).
+    """
+
+    def __init__(self, tree) -> None:
+        from scipy.spatial import cKDTree
+
+        pts, tangents = [], []
+        for b in tree.branches:
+            if len(b.points) < 2:
+                continue
+            g = np.gradient(np.asarray(b.points, dtype=np.float64), axis=0)
+            pts.append(b.points)
+            tangents.append(g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9))
+        self._kd = cKDTree(np.concatenate(pts))
+        self._tangents = np.concatenate(tangents)
+
+    def tangent(self, position: np.ndarray) -> np.ndarray:
+        """(3,) unit tangent of the centerline point nearest `position (3,)` mm (its sign is arbitrary)."""
+        return self._tangents[self._kd.query(np.asarray(position, dtype=np.float64))[1]]
+
+
+def damp_axial(T_reg: np.ndarray, T_prior: np.ndarray, axis: np.ndarray, gain: float) -> np.ndarray:
+    """T_reg (4, 4) whose camera-centre correction from T_prior along the unit `axis (3,)` is scaled by
+    `gain` (the correction across the axis and the rotation are T_reg's)."""
+    T = np.array(T_reg, dtype=np.float64)
+    a = float(np.dot(T[:3, 3] - T_prior[:3, 3], axis))
+    T[:3, 3] -= (1.0 - gain) * a * axis
     return T
 
 
@@ -180,6 +221,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
     records: list[TrackRecord] = []
     rejected_run = 0
+    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 else None
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
         if anchored:
@@ -211,13 +253,15 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             reason = ""
         accepted = not reason
         if accepted:
-            pose = result.pose if config.smoothing == "none" or anchored else \
-                blend_toward(result.pose, prior, config.smoothing_gain)
+            pose = result.pose
+            if anchored and axes is not None:
+                pose = damp_axial(pose, prior, axes.tangent(prior[:3, 3]), config.anchor_axial_gain)
+            if config.smoothing == "blend" and not anchored:
+                pose = blend_toward(pose, prior, config.smoothing_gain)
             rejected_run = 0
         else:
             pose = prior
-            if config.reanchor_counts == "all" or reason != "low confidence":
-                rejected_run += 1
+            rejected_run += 1
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
         timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
@@ -229,13 +273,18 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     return records
 
 
-def track_refiner():
-    """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior).
+TRACK_REFINER = dict(start_angles_rad=(), sizes=(24, 64), steps=(4, 4))
+"""`RefinerConfig` settings of `track-refiner` (the rest are the refiner's defaults)."""
+
+
+def track_refiner(**overrides):
+    """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior);
+    `overrides`: `RefinerConfig` fields that replace `TRACK_REFINER`'s (benchmarks).
 
     The one place the tracking default is built; adapt it here when the refiner's API changes."""
     from bronchopt.register.diffrend import DiffRendMethod
     from bronchopt.register.refiner import RefinerConfig
 
-    return DiffRendMethod(RefinerConfig(start_angles_rad=(), sizes=(24, 64), steps=(4, 4)), depth="estimate")
+    return DiffRendMethod(RefinerConfig(**{**TRACK_REFINER, **overrides}), depth="estimate")
 
 

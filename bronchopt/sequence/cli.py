@@ -99,8 +99,9 @@ def _run_track(args: argparse.Namespace) -> None:
     if args.sequence is None or args.out is None:
         raise InputError("track needs SEQ and --out OUT (or --compare OUT...).")
     try:
-        config = TrackingConfig(smoothing=args.smoothing, min_confidence=args.min_confidence,
-                                reanchor_after=args.reanchor_after)
+        given = {"smoothing": args.smoothing, "min_confidence": args.min_confidence,
+                 "reanchor_after": args.reanchor_after}
+        config = TrackingConfig(**{k: v for k, v in given.items() if v is not None})
     except ValueError as e:
         raise InputError(f"Bad tracking setting: {e}.") from None
     s = track_sequence(args.sequence, args.method or DEFAULT_METHOD, args.out, config,
@@ -126,6 +127,7 @@ def _run_import(args: argparse.Namespace) -> None:
 
 def add_sequence_parsers(subparsers) -> None:
     """Register simulate-sequence, import-sequence and track on an argparse subparsers object."""
+    from bronchopt.register.tracking import TrackingConfig
     from bronchopt.sequence.simulate import add_simulate_sequence_parser
 
     add_simulate_sequence_parser(subparsers)
@@ -149,10 +151,13 @@ def add_sequence_parsers(subparsers) -> None:
     p.add_argument("sequence", type=Path, nargs="?", metavar="SEQ", help="sequence folder")
     p.add_argument("--method", help="registration method (default track-refiner; as in evaluate)")
     p.add_argument("--out", type=Path, help="results folder (with --compare: optional markdown file)")
-    p.add_argument("--smoothing", choices=("none", "blend"), default="blend",
-                   help="SE(3) smoothing of each accepted pose towards its prior (default blend)")
-    p.add_argument("--min-confidence", type=float, default=0.5, help="confidence below which a frame keeps its prior")
-    p.add_argument("--reanchor-after", type=int, default=5, help="rejected frames in a row before re-anchoring")
+    defaults = TrackingConfig()
+    p.add_argument("--smoothing", choices=("none", "blend"),
+                   help=f"SE(3) smoothing of each accepted pose towards its prior (default {defaults.smoothing})")
+    p.add_argument("--min-confidence", type=float,
+                   help=f"confidence below which a frame keeps its prior (default {defaults.min_confidence:g})")
+    p.add_argument("--reanchor-after", type=int,
+                   help=f"rejected frames in a row before re-anchoring (default {defaults.reanchor_after})")
     p.add_argument("--overlay-stride", type=int, default=1, help="overlay and DS/NC/SI on every n-th frame")
     p.add_argument("--compare", type=Path, nargs="+", metavar="OUT", help="tracking outputs to put side by side")
     p.set_defaults(func=_run_track)

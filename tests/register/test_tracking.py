@@ -42,13 +42,14 @@ def test_blend_toward_is_the_geodesic():
 class _Shift:
     """Moves the prior by `shift` mm along world x and reports `confidence`."""
 
-    def __init__(self, shift=0.0, confidence=float("nan")):
+    def __init__(self, shift=0.0, confidence=float("nan"), direction=(1.0, 0.0, 0.0)):
         self.shift, self.confidence, self.inits = shift, confidence, []
+        self.direction = np.asarray(direction, dtype=np.float64)
 
     def register(self, frame, case, T_init, camera):
         self.inits.append(T_init.copy())
         T = T_init.copy()
-        T[0, 3] += self.shift
+        T[:3, 3] += self.shift * self.direction
         return RegistrationResult(pose=T, trajectory=np.stack([T_init, T]), confidence=self.confidence)
 
 
@@ -116,3 +117,53 @@ def test_track_refiner_is_a_builtin_method():
     assert "track-refiner" in available_methods()
     m = make_method("track-refiner")
     assert isinstance(m, DiffRendMethod) and m.config.start_angles_rad == ()
+
+
+def test_into_lumen_moves_the_centre_inside_and_keeps_the_rotation(small_case):
+    from bronchopt.register.tracking import into_lumen
+
+    b = max(small_case.tree.branches, key=lambda b: b.length)
+    i = len(b.points) // 2
+    tangent = b.points[i + 1] - b.points[i - 1]
+    normal = np.cross(tangent, [0.3, 0.5, 0.8])
+    normal /= np.linalg.norm(normal)
+    T = _pose([0.2, -0.1, 0.3], b.points[i] + (b.radius[i] + 1.5) * normal)  # 1.5 mm outside the wall
+    assert small_case.sdf.sample(T[:3, 3]) > 0
+    margin = min(1.0, 0.5 * b.radius[i])
+    M = into_lumen(T, small_case.sdf, margin)
+    assert small_case.sdf.sample(M[:3, 3]) <= -margin + 0.1
+    assert np.allclose(M[:3, :3], T[:3, :3]) and np.linalg.norm(M[:3, 3] - T[:3, 3]) < b.radius[i] + 1.5
+    inside = _pose([0, 0, 0], b.points[i])  # already deep enough: unchanged
+    assert np.array_equal(into_lumen(inside, small_case.sdf, margin), inside)
+
+
+def test_kept_poses_are_projected_into_the_lumen(small_case, camera):
+    # a method that pushes the pose across the airway, 0.6 mm a frame, walks it into the wall
+    b = max(small_case.tree.branches, key=lambda b: b.length)
+    side = np.cross(b.points[-1] - b.points[0], [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    cfg = dict(smoothing="none", max_step_mm=5.0, max_correction_mm=100.0)
+    _, off = _run(small_case, camera, _Shift(shift=0.6, direction=side), n=12,
+                  config=TrackingConfig(lumen_margin_mm=None, **cfg))
+    assert max(small_case.sdf.sample(r.pose[:3, 3]) for r in off) > -0.4  # without it: at the wall
+    _, recs = _run(small_case, camera, _Shift(shift=0.6, direction=side), n=12,
+                   config=TrackingConfig(lumen_margin_mm=0.5, **cfg))
+    assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -0.5 + 0.1 for r in recs)
+
+
+def test_damp_axial_scales_only_the_axial_correction():
+    from bronchopt.register.tracking import damp_axial
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0.1], [1.0, 2.0, 3.0])
+    axis = np.array([0.0, 0.0, 1.0])
+    D = damp_axial(reg, prior, axis, 0.25)
+    assert np.allclose(D[:3, 3], [1.0, 2.0, 0.75]) and np.allclose(D[:3, :3], reg[:3, :3])
+    assert np.allclose(damp_axial(reg, prior, -axis, 0.25), D)  # the tangent's sign does not matter
+    assert np.allclose(damp_axial(reg, prior, axis, 1.0), reg)
+
+
+def test_cli_leaves_the_tracking_defaults_to_the_config():
+    from bronchopt.cli import build_parser
+
+    args = build_parser().parse_args(["track", "SEQ", "--out", "OUT"])
+    assert args.min_confidence is None and args.reanchor_after is None and args.smoothing is None

@@ -53,6 +53,25 @@ def test_ate_agrees_with_an_independent_computation(tracked, small_sequence):
     assert abs(rmse - s["corrected"]["ate_mm"]["rmse"]) < 1e-3
 
 
+def test_evo_ape_agrees_with_the_summary(tracked, small_sequence):
+    """`evo_ape tum gt.txt poses.txt` (translation part, no alignment; evo's Python API, the test extra)
+    reproduces summary.json's ATE to 1e-3 mm."""
+    pytest.importorskip("evo", reason="evo is not installed (the test extra: pip install -e '.[test]')")
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    out, s = tracked
+    ref = file_interface.read_tum_trajectory_file(str(small_sequence / "gt.txt"))
+    est = file_interface.read_tum_trajectory_file(str(out / "poses.txt"))
+    ref, est = sync.associate_trajectories(ref, est)
+    assert est.num_poses == s["frames"]
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    for stat, key in ((metrics.StatisticsType.rmse, "rmse"), (metrics.StatisticsType.mean, "mean"),
+                      (metrics.StatisticsType.max, "max")):
+        assert abs(ape.get_statistic(stat) - s["corrected"]["ate_mm"][key]) < 1e-3, key
+
+
 def test_scrambled_depths_and_truth_give_identical_poses(tracked, small_sequence, tmp_path):
     seq = tmp_path / "scrambled"
     shutil.copytree(small_sequence, seq)
