@@ -7,7 +7,9 @@ Each sequence `CASE:SEED:FPS` (10 s; `CASE` a prepared phantom under `--cases-ro
 into `--work` and reused. Each variant (`VARIANTS`: a `TrackingConfig` override, or a method) is tracked
 on every sequence with the default method on one torch thread, and the rows give ATE RMSE / mean, max,
 mean rotation error, in-lumen and branch rates, the share of frames worse than the tracker's own pose
-(by more than 0.1 mm), accepted share and frames/s, with the per-stage ms. ATM_001 is never used here.
+(by more than 0.1 mm), accepted share and frames/s, with the per-stage ms (frames/s only compare within
+one run: the machine is shared). The corrected poses go to `--work/<sequence>__<variant>.npy`. ATM_001 is
+never used here.
 Raw results: benchmarks/results/track_prior.txt.
 """
 
@@ -51,6 +53,9 @@ VARIANTS: dict[str, tuple] = {
     "steps-3-2": (_refiner(steps=(3, 2)), {}),
     "steps-2-2": (_refiner(steps=(2, 2)), {}),
     "sizes-24-48": (_refiner(sizes=(24, 48)), {}),
+    "steps-1-2": (_refiner(steps=(1, 2)), {}),
+    "fine-only-2": (_refiner(sizes=(64,), steps=(2,)), {}),
+    "fine-only-3": (_refiner(sizes=(64,), steps=(3,)), {}),
     "diffrend-best": ("diffrend-best", {}),
 }
 
@@ -114,6 +119,7 @@ def main() -> None:
         for name in args.variants:
             method_name, overrides = VARIANTS[name]
             records, _ = run_variant(seq, case, method_name, overrides)
+            np.save(seq_dir.parent / f"{seq_dir.name}__{name}.npy", np.stack([r.pose for r in records]))
             lines.append(row(f"{name_seq} / {name}", seq, case, records))
             print(lines[-1], flush=True)
     write_results("\n".join(lines) + "\n", args.out)

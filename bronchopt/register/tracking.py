@@ -181,6 +181,21 @@ def damp_axial(T_reg: np.ndarray, T_prior: np.ndarray, axis: np.ndarray, gain: f
     return T
 
 
+def fixed_lag_smooth(P: np.ndarray, E: np.ndarray, lag: int) -> np.ndarray:
+    """(N, 4, 4) the corrected trajectory `P (N, 4, 4)` smoothed over a window of `lag` frames each side:
+    pose k is the SE(3) mean (one Gauss-Newton step about `P_k`) of the poses `P_j · (E_j^-1 · E_k)`,
+    |j - k| <= lag, i.e. each neighbour moved to frame k by the tracker's relative motion `E (N, 4, 4)`.
+    A live system would output pose k `lag` frames late. lag 0: P itself."""
+    P, E = (torch.as_tensor(np.asarray(a, dtype=np.float64)) for a in (P, E))
+    n = len(P)
+    out = P.clone()
+    for k in range(n):
+        j = torch.arange(max(0, k - lag), min(n, k + lag + 1))
+        Q = compose(P[j], compose(inverse(E[j]), E[k].expand(len(j), 4, 4)))
+        out[k] = compose(P[k], se3_exp(se3_log(compose(inverse(P[k]).expand(len(j), 4, 4), Q)).mean(0)))
+    return out.numpy()
+
+
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad

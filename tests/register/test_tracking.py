@@ -60,7 +60,7 @@ def _line(case, n):
     return np.stack([look_along(torch.tensor(q), fwd).numpy() for q in p])
 
 
-def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none")):
+def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0)):
     E = _line(case, n)
     rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
     return E, track_frames(lambda k: rgb, np.arange(n) / 10.0, E, case, camera, method, "fake", config)
@@ -77,8 +77,9 @@ def test_first_frame_from_the_tracker_then_the_prior(small_case, camera):
 
 
 def test_low_confidence_keeps_the_prior_and_reanchors(small_case, camera):
-    m = _Shift(shift=0.5, confidence=0.01)  # below the default min_confidence
-    E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4))
+    m = _Shift(shift=0.5, confidence=0.01)  # below min_confidence
+    E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4, min_confidence=0.1,
+                                                                      anchor_axial_gain=1.0))
     assert not any(r.accepted for r in recs) and all(r.reason == "low confidence" for r in recs)
     assert [k for k, r in enumerate(recs) if r.anchored] == [0, 4, 8]
     assert all(np.allclose(r.pose, E[k]) for k, r in enumerate(recs))  # the tracker's motion only
@@ -138,17 +139,18 @@ def test_into_lumen_moves_the_centre_inside_and_keeps_the_rotation(small_case):
 
 
 def test_kept_poses_are_projected_into_the_lumen(small_case, camera):
-    # a method that pushes the pose across the airway, 0.6 mm a frame, walks it into the wall
+    # a method that pushes the pose across the airway, 1 mm a frame, walks it to the wall
     b = max(small_case.tree.branches, key=lambda b: b.length)
     side = np.cross(b.points[-1] - b.points[0], [0.3, 0.5, 0.8])
     side /= np.linalg.norm(side)
-    cfg = dict(smoothing="none", max_step_mm=5.0, max_correction_mm=100.0)
-    _, off = _run(small_case, camera, _Shift(shift=0.6, direction=side), n=12,
+    cfg = dict(smoothing="none", max_step_mm=5.0, max_correction_mm=100.0, reanchor_after=100)
+    n = int(b.radius.max()) + 4
+    _, off = _run(small_case, camera, _Shift(shift=1.0, direction=side), n=n,
                   config=TrackingConfig(lumen_margin_mm=None, **cfg))
-    assert max(small_case.sdf.sample(r.pose[:3, 3]) for r in off) > -0.4  # without it: at the wall
-    _, recs = _run(small_case, camera, _Shift(shift=0.6, direction=side), n=12,
-                   config=TrackingConfig(lumen_margin_mm=0.5, **cfg))
-    assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -0.5 + 0.1 for r in recs)
+    assert max(small_case.sdf.sample(r.pose[:3, 3]) for r in off) > -1.0  # without it: within 1 mm of the wall
+    _, recs = _run(small_case, camera, _Shift(shift=1.0, direction=side), n=n,
+                   config=TrackingConfig(lumen_margin_mm=1.0, **cfg))
+    assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -1.0 + 0.05 for r in recs)
 
 
 def test_damp_axial_scales_only_the_axial_correction():
@@ -160,6 +162,22 @@ def test_damp_axial_scales_only_the_axial_correction():
     assert np.allclose(D[:3, 3], [1.0, 2.0, 0.75]) and np.allclose(D[:3, :3], reg[:3, :3])
     assert np.allclose(damp_axial(reg, prior, -axis, 0.25), D)  # the tangent's sign does not matter
     assert np.allclose(damp_axial(reg, prior, axis, 1.0), reg)
+
+
+def test_anchored_frames_drop_the_axial_correction(small_case, camera):
+    from bronchopt.register.tracking import CenterlineAxes
+
+    E = _line(small_case, 3)
+    axis = CenterlineAxes(small_case.tree).tangent(E[0][:3, 3])
+    side = np.cross(axis, [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    direction = (axis + side) / np.sqrt(2)  # half along the airway, half across it
+    _, recs = _run(small_case, camera, _Shift(shift=1.0, direction=direction), n=3,
+                   config=TrackingConfig(smoothing="none"))
+    step0 = recs[0].pose[:3, 3] - recs[0].prior[:3, 3]
+    assert abs(step0 @ axis) < 1e-9 and np.isclose(step0 @ side, 1 / np.sqrt(2))  # anchor: across only
+    step1 = recs[1].pose[:3, 3] - recs[1].prior[:3, 3]
+    assert np.allclose(step1, direction)  # later frames keep the whole correction
 
 
 def test_cli_leaves_the_tracking_defaults_to_the_config():
