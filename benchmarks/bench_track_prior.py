@@ -44,11 +44,15 @@ def _refiner(**overrides):
 # name -> (method name or factory, TrackingConfig overrides of the defaults)
 VARIANTS: dict[str, tuple] = {
     "default": (DEFAULT_METHOD, {}),
-    "session1": (DEFAULT_METHOD, {"min_confidence": 0.1, "anchor_axial_gain": 1.0, "lumen_margin_mm": None}),
+    "session1": (DEFAULT_METHOD, {"min_confidence": 0.1, "anchor_axial_gain": 1.0, "lumen_margin_mm": None,
+                                  "register_hz": None}),
+    "every-frame": (DEFAULT_METHOD, {"register_hz": None}),
     "no-lumen": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
     "no-anchor-axial": (DEFAULT_METHOD, {"anchor_axial_gain": 1.0}),
     "min-confidence-0.1": (DEFAULT_METHOD, {"min_confidence": 0.1}),
     "no-smoothing": (DEFAULT_METHOD, {"smoothing": "none"}),
+    "register-15hz": (DEFAULT_METHOD, {"register_hz": 15.0}),
+    "register-10hz": (DEFAULT_METHOD, {"register_hz": 10.0}),
     "steps-2-3": (_refiner(steps=(2, 3)), {}),
     "steps-3-2": (_refiner(steps=(3, 2)), {}),
     "steps-2-2": (_refiner(steps=(2, 2)), {}),

@@ -8,7 +8,8 @@ For each case and seed a sequence is simulated (timed), then tracked with each M
 (diffrend-best: the same refiner from 9 starts, to show whether a good prior makes one start enough;
 timed per stage; the overlay/DS pass is reported separately since a live system would not run
 it). `--atm` adds the acceptance runs on a prepared ATM_001 (seed 5, with and without `--divergence 3`),
-which evaluate only: no setting is chosen on them. Raw results: benchmarks/results/tracking.txt.
+which evaluate only: no setting is chosen on them. Raw results: benchmarks/results/tracking.txt (`--out`),
+and the `track` reports of the ATM runs beside it (`<out stem>_atm_seed5[_div3].md`).
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def main() -> None:
                 c, k = s["corrected"], s["tracker"]
                 md = out / "summary.md"
                 if md.is_file():  # the `track` report of the default run, kept beside tracking.txt
-                    name = "tracking_atm_seed5" + ("_div3" if div else "") + ".md"
+                    name = f"{args.out.stem}_atm_seed5" + ("_div3" if div else "") + ".md"
                     (args.out.parent / name).write_text(md.read_text().replace(str(tmp), "<tmp>"))
                 label = f"ATM_001 seed 5 divergence {div:g} / track-refiner / default ({TrackingConfig().smoothing})"
                 lines.append(f"| {label} | {k['ate_mm']['rmse']:.2f} | "

@@ -33,7 +33,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--case", type=Path, required=True, help="prepared phantom case")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 7])
-    ap.add_argument("--min-confidence", type=float, nargs="+", default=[TrackingConfig().min_confidence, 0.0])
+    ap.add_argument("--min-confidence", type=float, nargs="+", default=[TrackingConfig().min_confidence, 0.1])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_confidence.txt"))
     args = ap.parse_args()
     torch.set_num_threads(1)

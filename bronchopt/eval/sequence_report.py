@@ -194,7 +194,8 @@ def _fmt(x, digits: int = 2, pct: bool = False) -> str:
 def summary_markdown(summary: dict) -> str:
     s = summary
     lines = [f"# Tracking: `{s['method']}` on {s['sequence']}", "",
-             f"{s['frames']} frames at {s['fps']:g} fps; {_fmt(s['accepted_rate'], pct=True)} accepted, "
+             f"{s['frames']} frames at {s['fps']:g} fps; {_fmt(s.get('registered_rate', 1.0), pct=True)} registered, "
+             f"{_fmt(s['accepted_rate'], pct=True)} accepted, "
              f"{s['reanchors']} re-anchor(s); {s['timing']['fps']:.1f} frames/s end to end "
              f"({s['timing']['ms_per_frame']:.1f} ms per frame).", ""]
     if "corrected" in s:
@@ -287,6 +288,7 @@ def build_summary(seq, case, records, method_name: str, method_info: dict, confi
     s = {"format": "bronchopt-track/1", "sequence": str(seq.root), "method": method_name, "frames": len(records),
          "fps": float(seq.meta.get("fps", math.nan)), "config": config, "method_info": method_info,
          "accepted_rate": float(np.mean([r.accepted for r in records])),
+         "registered_rate": float(np.mean([r.reason != "not registered" for r in records])),
          "reanchors": int(sum(r.anchored for r in records[1:])),
          "rejected_reasons": {k: sum(r.reason == k for r in records) for k in sorted({r.reason for r in records} - {""})},
          "timing": {"ms_per_frame": ms, "fps": 1000.0 / ms if ms > 0 else math.nan, "wall_s": wall_s,

@@ -94,6 +94,14 @@ class TrackingConfig:
     the axial error in small, blended steps where the anatomy shows it (near carinas). 1: off
     (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
     ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
+    register_hz: float | None = 15.0
+    """register at most this often (per second of the sequence's time): a frame that comes sooner after
+    the last registered one keeps its prior (reason `not registered`; it does not count towards
+    re-anchoring). Anchored frames are always registered. None: every frame. A throughput setting: at
+    30 fps 15 Hz registers every other frame, 2-3x the frames/s; on four 30-fps phantom sequences it
+    cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
+    lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
+    15 fps or less are registered on every frame."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -105,6 +113,8 @@ class TrackingConfig:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
+        if self.register_hz is not None and not self.register_hz > 0:
+            raise ValueError(f"register_hz must be > 0 or None, got {self.register_hz}")
         if not 0.0 <= self.anchor_axial_gain <= 1.0:
             raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
         if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
@@ -181,21 +191,6 @@ def damp_axial(T_reg: np.ndarray, T_prior: np.ndarray, axis: np.ndarray, gain: f
     return T
 
 
-def fixed_lag_smooth(P: np.ndarray, E: np.ndarray, lag: int) -> np.ndarray:
-    """(N, 4, 4) the corrected trajectory `P (N, 4, 4)` smoothed over a window of `lag` frames each side:
-    pose k is the SE(3) mean (one Gauss-Newton step about `P_k`) of the poses `P_j · (E_j^-1 · E_k)`,
-    |j - k| <= lag, i.e. each neighbour moved to frame k by the tracker's relative motion `E (N, 4, 4)`.
-    A live system would output pose k `lag` frames late. lag 0: P itself."""
-    P, E = (torch.as_tensor(np.asarray(a, dtype=np.float64)) for a in (P, E))
-    n = len(P)
-    out = P.clone()
-    for k in range(n):
-        j = torch.arange(max(0, k - lag), min(n, k + lag + 1))
-        Q = compose(P[j], compose(inverse(E[j]), E[k].expand(len(j), 4, 4)))
-        out[k] = compose(P[k], se3_exp(se3_log(compose(inverse(P[k]).expand(len(j), 4, 4), Q)).mean(0)))
-    return out.numpy()
-
-
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
@@ -237,6 +232,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     records: list[TrackRecord] = []
     rejected_run = 0
     axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 else None
+    last_registered = -math.inf
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
         if anchored:
@@ -249,6 +245,15 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         t0 = time.perf_counter()
         rgb = frames(k)
         t1 = time.perf_counter()
+        too_soon = config.register_hz is not None and times[k] - last_registered < (1.0 - 1e-3) / config.register_hz
+        if too_soon and not anchored:
+            records.append(TrackRecord(t=float(times[k]), prior=prior, registered=prior, pose=prior,
+                                       confidence=math.nan, accepted=False, anchored=False, reason="not registered",
+                                       ms=1000.0 * (time.perf_counter() - t0), timings={"read_s": t1 - t0}))
+            if progress is not None:
+                progress(k)
+            continue
+        last_registered = float(times[k])
         result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
                               method_name)
         t2 = time.perf_counter()

@@ -100,8 +100,11 @@ def _run_track(args: argparse.Namespace) -> None:
         raise InputError("track needs SEQ and --out OUT (or --compare OUT...).")
     try:
         given = {"smoothing": args.smoothing, "min_confidence": args.min_confidence,
-                 "reanchor_after": args.reanchor_after}
-        config = TrackingConfig(**{k: v for k, v in given.items() if v is not None})
+                 "reanchor_after": args.reanchor_after, "register_hz": args.register_hz}
+        given = {k: v for k, v in given.items() if v is not None}
+        if given.get("register_hz") == 0:
+            given["register_hz"] = None  # every frame
+        config = TrackingConfig(**given)
     except ValueError as e:
         raise InputError(f"Bad tracking setting: {e}.") from None
     s = track_sequence(args.sequence, args.method or DEFAULT_METHOD, args.out, config,
@@ -158,6 +161,9 @@ def add_sequence_parsers(subparsers) -> None:
                    help=f"confidence below which a frame keeps its prior (default {defaults.min_confidence:g})")
     p.add_argument("--reanchor-after", type=int,
                    help=f"rejected frames in a row before re-anchoring (default {defaults.reanchor_after})")
+    p.add_argument("--register-hz", type=float,
+                   help=f"register at most this often per second of video, other frames keep their prior "
+                        f"(default {defaults.register_hz:g}; 0: every frame)")
     p.add_argument("--overlay-stride", type=int, default=1, help="overlay and DS/NC/SI on every n-th frame")
     p.add_argument("--compare", type=Path, nargs="+", metavar="OUT", help="tracking outputs to put side by side")
     p.set_defaults(func=_run_track)

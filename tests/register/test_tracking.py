@@ -180,6 +180,16 @@ def test_anchored_frames_drop_the_axial_correction(small_case, camera):
     assert np.allclose(step1, direction)  # later frames keep the whole correction
 
 
+def test_register_hz_registers_every_other_frame_and_carries_the_prior(small_case, camera):
+    m = _Shift(shift=0.2)  # frames at 10 fps, registration at most 5 times a second
+    E, recs = _run(small_case, camera, m, n=8, config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0,
+                                                                     register_hz=5.0))
+    assert len(m.inits) == 4 and [r.reason for r in recs[1::2]] == ["not registered"] * 4
+    for k in range(1, 8, 2):  # a skipped frame is its prior: the last pose moved by the tracker's motion
+        assert np.allclose(recs[k].pose, prior_pose(recs[k - 1].pose, E[k - 1], E[k]))
+    assert not any(r.anchored for r in recs[1:])  # skipped frames do not count towards re-anchoring
+
+
 def test_cli_leaves_the_tracking_defaults_to_the_config():
     from bronchopt.cli import build_parser
 
