@@ -45,7 +45,7 @@ def _refiner(**overrides):
 VARIANTS: dict[str, tuple] = {
     "default": (DEFAULT_METHOD, {}),
     "session1": (DEFAULT_METHOD, {"min_confidence": 0.1, "anchor_axial_gain": 1.0, "lumen_margin_mm": None,
-                                  "register_hz": None}),
+                                  "register_hz": None, "rotation_gain": 1.0}),
     "every-frame": (DEFAULT_METHOD, {"register_hz": None}),
     "no-lumen": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
     "no-anchor-axial": (DEFAULT_METHOD, {"anchor_axial_gain": 1.0}),
@@ -61,6 +61,8 @@ VARIANTS: dict[str, tuple] = {
     "fine-only-2": (_refiner(sizes=(64,), steps=(2,)), {}),
     "fine-only-3": (_refiner(sizes=(64,), steps=(3,)), {}),
     "diffrend-best": ("diffrend-best", {}),
+    "rotation-gain-1": (DEFAULT_METHOD, {"rotation_gain": 1.0}),
+    "rotation-gain-0": (DEFAULT_METHOD, {"rotation_gain": 0.0}),
 }
 
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Literal
 
 import numpy as np
@@ -94,6 +94,13 @@ class TrackingConfig:
     the axial error in small, blended steps where the anatomy shows it (near carinas). 1: off
     (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
     ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
+    rotation_gain: float = 0.5
+    """share of a result's rotation correction of the prior that is kept (before the gates; the
+    translation is the result's): the tracker's rotation error is small (0.03-0.045 rad on the phantom
+    sequences) and the loop's full rotation corrections were noisier than that (0.036-0.052 rad). On five
+    phantom sequences (`benchmarks/results/track_prior_rotation.txt`) 0.5 lowered the mean rotation error
+    0.044 -> 0.039 rad at the same ATE (1.17 mm); 0 (the tracker's rotation) gave 0.037 rad but 1.19 mm.
+    1: off (session 1)."""
     register_hz: float | None = 15.0
     """register at most this often (per second of the sequence's time): a frame that comes sooner after
     the last registered one keeps its prior (reason `not registered`; it does not count towards
@@ -113,6 +120,8 @@ class TrackingConfig:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
+        if not 0.0 <= self.rotation_gain <= 1.0:
+            raise ValueError(f"rotation_gain must be in [0, 1], got {self.rotation_gain}")
         if self.register_hz is not None and not self.register_hz > 0:
             raise ValueError(f"register_hz must be > 0 or None, got {self.register_hz}")
         if not 0.0 <= self.anchor_axial_gain <= 1.0:
@@ -191,6 +200,14 @@ def damp_axial(T_reg: np.ndarray, T_prior: np.ndarray, axis: np.ndarray, gain: f
     return T
 
 
+def damp_rotation(T_reg: np.ndarray, T_prior: np.ndarray, gain: float) -> np.ndarray:
+    """T_reg (4, 4) with only `gain` of its rotation away from T_prior (the SE(3) geodesic from T_prior,
+    `blend_toward`), and T_reg's own camera centre."""
+    T = blend_toward(T_reg, T_prior, 1.0 - gain)
+    T[:3, 3] = np.asarray(T_reg, dtype=np.float64)[:3, 3]
+    return T
+
+
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
@@ -257,6 +274,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
                               method_name)
         t2 = time.perf_counter()
+        if config.rotation_gain < 1.0:
+            result = replace(result, pose=damp_rotation(result.pose, prior, config.rotation_gain))
         dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
         lim_t, lim_r = ((config.max_anchor_mm, config.max_anchor_rad) if anchored
                         else (config.max_step_mm, config.max_step_rad))

@@ -190,6 +190,17 @@ def test_register_hz_registers_every_other_frame_and_carries_the_prior(small_cas
     assert not any(r.anchored for r in recs[1:])  # skipped frames do not count towards re-anchoring
 
 
+def test_damp_rotation_keeps_the_centre_and_part_of_the_turn():
+    from bronchopt.register.tracking import damp_rotation
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0.4], [1.0, -2.0, 0.5])
+    D = damp_rotation(reg, prior, 0.5)
+    assert np.allclose(D[:3, 3], reg[:3, 3])
+    assert np.allclose(Rotation.from_matrix(D[:3, :3]).as_rotvec(), [0, 0, 0.2])
+    assert np.allclose(damp_rotation(reg, prior, 1.0), reg)
+    assert np.allclose(damp_rotation(reg, prior, 0.0)[:3, :3], prior[:3, :3])
+
+
 def test_cli_leaves_the_tracking_defaults_to_the_config():
     from bronchopt.cli import build_parser
 
