@@ -13,7 +13,9 @@ error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose).
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
 make the frame start from the tracker again. On an anchored frame the correction along the airway's
 axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
-kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`).
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). A result keeps only
+`rotation_gain` of its rotation correction (`damp_rotation`), and frames closer than `1 / register_hz`
+to the last registered one keep their prior without being registered (throughput).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
 `T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
