@@ -1,9 +1,10 @@
 """Tracking, session 2 (issue 10): what each part of the track loop buys, on phantom sequences only.
 
     .venv/bin/python benchmarks/bench_track_prior.py --work out/track_prior [--variants NAME ...]
-        [--sequences ph100:1:15 ph100:7:15 phantom0:0:10] [--cases-root out]
+        [--sequences ph100:1:15 ph100:7:15 phantom0:0:10 ph100:5:30 phantom0:5:30:3] [--cases-root out]
 
-Each sequence `CASE:SEED:FPS` (10 s; `CASE` a prepared phantom under `--cases-root`) is simulated once
+Each sequence `CASE:SEED:FPS[:DIVERGENCE_MM]` (10 s; `CASE` a prepared phantom under `--cases-root`:
+session 2 used ph100 = `bronchopt phantom --seed 100` and the demo's phantom0, both prepared with defaults) is simulated once
 into `--work` and reused. Each variant (`VARIANTS`: a `TrackingConfig` override, or a method) is tracked
 on every sequence with the default method on one torch thread, and the rows give ATE RMSE / mean, max,
 mean rotation error, in-lumen and branch rates, the share of frames worse than the tracker's own pose
@@ -33,6 +34,7 @@ from bronchopt.register.tracking import DEFAULT_METHOD, TrackingConfig, track_fr
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 from bronchopt.sequence.simulate import SequenceConfig, simulate_sequence  # noqa: E402
 
+
 def _refiner(**overrides):
     """A `track_refiner` variant (RefinerConfig overrides) as a method factory."""
     def factory():
@@ -51,7 +53,6 @@ VARIANTS: dict[str, tuple] = {
     "no-anchor-axial": (DEFAULT_METHOD, {"anchor_axial_gain": 1.0}),
     "min-confidence-0.1": (DEFAULT_METHOD, {"min_confidence": 0.1}),
     "no-smoothing": (DEFAULT_METHOD, {"smoothing": "none"}),
-    "register-15hz": (DEFAULT_METHOD, {"register_hz": 15.0}),
     "register-10hz": (DEFAULT_METHOD, {"register_hz": 10.0}),
     "steps-2-3": (_refiner(steps=(2, 3)), {}),
     "steps-3-2": (_refiner(steps=(3, 2)), {}),
@@ -104,7 +105,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, required=True, help="folder for the simulated sequences (reused)")
     ap.add_argument("--cases-root", type=Path, default=Path("out"), help="folder holding the prepared phantoms")
-    ap.add_argument("--sequences", nargs="+", default=["ph100:1:15", "ph100:7:15", "phantom0:0:10"])
+    ap.add_argument("--sequences", nargs="+",
+                    default=["phantom0:0:10", "ph100:1:15", "ph100:7:15", "ph100:5:30", "phantom0:5:30:3"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_prior.txt"))
