@@ -11,7 +11,11 @@ The first frame and every re-anchor start from the tracker pose itself (`T_prior
 where the tracker's whole registration error may have to be undone), and it lies within the tracker's
 error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose). A rejected frame keeps
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
-make the frame start from the tracker again.
+make the frame start from the tracker again. On an anchored frame the correction along the airway's
+axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). A result keeps only
+`rotation_gain` of its rotation correction (`damp_rotation`), and frames closer than `1 / register_hz`
+to the last registered one keep their prior without being registered (throughput).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
 `T = T_reg · exp(gain · log(T_reg^-1 · T_prior))`: a first-order filter whose motion model is the
@@ -30,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Literal
 
 import numpy as np
@@ -49,15 +53,15 @@ DEFAULT_METHOD = "track-refiner"
 class TrackingConfig:
     """Settings of the track loop (module docstring). Chosen on phantom sequences only."""
 
-    min_confidence: float = 0.1
+    min_confidence: float = 0.0
     """a result with confidence below this keeps the prior (NaN confidence is accepted). The verifier's
-    confidence is 0 when it keeps the prior and `1 - exp(-gain / noise)` otherwise. Chosen on three
-    phantom sequences (ph100 seeds 1 and 7 at 15 fps, the demo's phantom 0 at 10 fps;
-    `benchmarks/results/track_confidence.txt`) by the rule "never worse than the tracker on any of them,
-    then the lowest mean ATE": 0.05 gave 1.10 / 1.05 / 4.52 mm (the demo worse than its 4.09 mm
-    tracker), 0.1 gave 1.15 / 1.07 / 2.50, 0.2 gave 3.29 / 1.13 / 2.55, 0.5 (chosen before the verifier
-    reported a confidence) 3.17 / 2.46 / 2.62 (ph100 before the verifier's evidence gate, the demo with
-    it; the final figures with both are in BENCHMARKS.md)."""
+    confidence is 0 when it keeps the prior (the result is then the prior itself) and
+    `1 - exp(-gain / noise)` otherwise. Session 1 chose 0.1 on three phantom sequences (ph100 seeds 1
+    and 7, the demo's phantom 0; `benchmarks/results/track_confidence.txt`): at 0 or 0.05 the demo's bad
+    trachea anchor (see `anchor_axial_gain`) was kept, and 0.1 let the frames after it re-anchor. With
+    the anchor's axial step damped, 0 pays on all five phantom sequences of session 2 (mean ATE 1.16 mm
+    against 1.45): a small gain is no sign that the prior drifted, and re-anchoring to the tracker after
+    `reanchor_after` such frames threw the correction away (BENCHMARKS.md "Tracking, session 2")."""
     reanchor_after: int = 5
     """this many rejected frames in a row re-anchor the next frame to the tracker."""
     max_step_mm: float = 3.0
@@ -84,6 +88,33 @@ class TrackingConfig:
     0.049 rad), so it is the default."""
     smoothing_gain: float = 0.3
     """0 = no smoothing, 1 = the prior only."""
+    anchor_axial_gain: float = 0.0
+    """share of an anchored frame's correction along the airway's axis (the tangent of the centerline
+    nearest the prior's camera centre) that is kept; the correction across the axis and the rotation
+    are kept whole. In a tube the depth hardly fixes the position along the axis, and an anchor's
+    large step can run along it (the demo's trachea: 5 -> 10 mm); the following frames then correct
+    the axial error in small, blended steps where the anatomy shows it (near carinas). 1: off
+    (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
+    ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
+    rotation_gain: float = 0.5
+    """share of a result's rotation correction of the prior that is kept (before the gates; the
+    translation is the result's): the tracker's rotation error is small (0.03-0.045 rad on the phantom
+    sequences) and the loop's full rotation corrections were noisier than that (0.036-0.052 rad). On five
+    phantom sequences (`benchmarks/results/track_prior_rotation.txt`) 0.5 lowered the mean rotation error
+    0.044 -> 0.039 rad at the same ATE (1.17 mm); 0 (the tracker's rotation) gave 0.037 rad but 1.19 mm.
+    1: off (session 1)."""
+    register_hz: float | None = 15.0
+    """register at most this often (per second of the sequence's time): a frame that comes sooner after
+    the last registered one keeps its prior (reason `not registered`; it does not count towards
+    re-anchoring). Anchored frames are always registered. None: every frame. A throughput setting: at
+    30 fps 15 Hz registers every other frame, 2-3x the frames/s; on four 30-fps phantom sequences it
+    cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
+    lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
+    15 fps or less are registered on every frame."""
+    lumen_margin_mm: float | None = 1.0
+    """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
+    centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
+    gradient until it is (`into_lumen`; orientation kept). None: off (session 1)."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -91,6 +122,14 @@ class TrackingConfig:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
+        if not 0.0 <= self.rotation_gain <= 1.0:
+            raise ValueError(f"rotation_gain must be in [0, 1], got {self.rotation_gain}")
+        if self.register_hz is not None and not self.register_hz > 0:
+            raise ValueError(f"register_hz must be > 0 or None, got {self.register_hz}")
+        if not 0.0 <= self.anchor_axial_gain <= 1.0:
+            raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
+        if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
+            raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
 
 
 def prior_pose(T_prev: np.ndarray, E_prev: np.ndarray, E_cur: np.ndarray) -> np.ndarray:
@@ -103,6 +142,72 @@ def blend_toward(T: np.ndarray, T_target: np.ndarray, gain: float) -> np.ndarray
     """`T · exp(gain · log(T^-1 · T_target))` (4, 4): the SE(3) geodesic from T (gain 0) to T_target (1)."""
     Tt, Tg = torch.as_tensor(T, dtype=torch.float64), torch.as_tensor(T_target, dtype=torch.float64)
     return compose(Tt, se3_exp(gain * se3_log(compose(inverse(Tt), Tg)))).numpy()
+
+
+def into_lumen(T: np.ndarray, sdf, margin_mm: float, iterations: int = 4, h_mm: float = 0.25) -> np.ndarray:
+    """Pose T (4, 4) with its camera centre moved into the lumen to at least `margin_mm` from the wall.
+
+    A centre c with `s = SDF(c) > -margin_mm` steps along the SDF's unit gradient g (central
+    differences, `h_mm`) by `c <- c - (s + margin_mm) g`, at most `iterations` times; the rotation is
+    kept. A centre already deep enough, or one where the gradient vanishes, is returned unchanged.
+    `sdf`: the case's `SDFGrid` (mm, negative inside)."""
+    T = np.array(T, dtype=np.float64)
+    c = T[:3, 3].copy()
+    offsets = h_mm * np.concatenate([np.eye(3), -np.eye(3)])
+    for _ in range(iterations):
+        s = float(sdf.sample(c))
+        if s <= -margin_mm:
+            break
+        v = sdf.sample(c + offsets)
+        g = (v[:3] - v[3:]) / (2 * h_mm)
+        n = float(np.linalg.norm(g))
+        if not n > 1e-6:
+            break
+        c = c - (s + margin_mm) * g / n
+    T[:3, 3] = c
+    return T
+
+
+class CenterlineAxes:
+    """Unit tangents of a case's centerline, looked up at the nearest centerline point.
+
+    Args:
+        tree: the case's `AirwayTree` (world mm).
+    """
+
+    def __init__(self, tree) -> None:
+        from scipy.spatial import cKDTree
+
+        pts, tangents = [], []
+        for b in tree.branches:
+            if len(b.points) < 2:
+                continue
+            g = np.gradient(np.asarray(b.points, dtype=np.float64), axis=0)
+            pts.append(b.points)
+            tangents.append(g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9))
+        self._kd = cKDTree(np.concatenate(pts))
+        self._tangents = np.concatenate(tangents)
+
+    def tangent(self, position: np.ndarray) -> np.ndarray:
+        """(3,) unit tangent of the centerline point nearest `position (3,)` mm (its sign is arbitrary)."""
+        return self._tangents[self._kd.query(np.asarray(position, dtype=np.float64))[1]]
+
+
+def damp_axial(T_reg: np.ndarray, T_prior: np.ndarray, axis: np.ndarray, gain: float) -> np.ndarray:
+    """T_reg (4, 4) whose camera-centre correction from T_prior along the unit `axis (3,)` is scaled by
+    `gain` (the correction across the axis and the rotation are T_reg's)."""
+    T = np.array(T_reg, dtype=np.float64)
+    a = float(np.dot(T[:3, 3] - T_prior[:3, 3], axis))
+    T[:3, 3] -= (1.0 - gain) * a * axis
+    return T
+
+
+def damp_rotation(T_reg: np.ndarray, T_prior: np.ndarray, gain: float) -> np.ndarray:
+    """T_reg (4, 4) with only `gain` of its rotation away from T_prior (the SE(3) geodesic from T_prior,
+    `blend_toward`), and T_reg's own camera centre."""
+    T = blend_toward(T_reg, T_prior, 1.0 - gain)
+    T[:3, 3] = np.asarray(T_reg, dtype=np.float64)[:3, 3]
+    return T
 
 
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
@@ -145,6 +250,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
     records: list[TrackRecord] = []
     rejected_run = 0
+    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 else None
+    last_registered = -math.inf
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
         if anchored:
@@ -152,12 +259,25 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         prior = tracker[k].copy() if anchored else prior_pose(records[-1].pose, tracker[k - 1], tracker[k])
         if not anchored and _implausible(prior, tracker[k], config):
             anchored, prior, rejected_run = True, tracker[k].copy(), 0
+        if config.lumen_margin_mm is not None:
+            prior = into_lumen(prior, case.sdf, config.lumen_margin_mm)
         t0 = time.perf_counter()
         rgb = frames(k)
         t1 = time.perf_counter()
+        too_soon = config.register_hz is not None and times[k] - last_registered < (1.0 - 1e-3) / config.register_hz
+        if too_soon and not anchored:
+            records.append(TrackRecord(t=float(times[k]), prior=prior, registered=prior, pose=prior,
+                                       confidence=math.nan, accepted=False, anchored=False, reason="not registered",
+                                       ms=1000.0 * (time.perf_counter() - t0), timings={"read_s": t1 - t0}))
+            if progress is not None:
+                progress(k)
+            continue
+        last_registered = float(times[k])
         result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
                               method_name)
         t2 = time.perf_counter()
+        if config.rotation_gain < 1.0:
+            result = replace(result, pose=damp_rotation(result.pose, prior, config.rotation_gain))
         dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
         lim_t, lim_r = ((config.max_anchor_mm, config.max_anchor_rad) if anchored
                         else (config.max_step_mm, config.max_step_rad))
@@ -174,12 +294,17 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             reason = ""
         accepted = not reason
         if accepted:
-            pose = result.pose if config.smoothing == "none" or anchored else \
-                blend_toward(result.pose, prior, config.smoothing_gain)
+            pose = result.pose
+            if anchored and axes is not None:
+                pose = damp_axial(pose, prior, axes.tangent(prior[:3, 3]), config.anchor_axial_gain)
+            if config.smoothing == "blend" and not anchored:
+                pose = blend_toward(pose, prior, config.smoothing_gain)
             rejected_run = 0
         else:
             pose = prior
             rejected_run += 1
+        if config.lumen_margin_mm is not None:
+            pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
         timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
         records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
                                    confidence=conf, accepted=accepted, anchored=anchored, reason=reason,
@@ -189,13 +314,18 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     return records
 
 
-def track_refiner():
-    """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior).
+TRACK_REFINER = dict(start_angles_rad=(), sizes=(24, 64), steps=(4, 4))
+"""`RefinerConfig` settings of `track-refiner` (the rest are the refiner's defaults)."""
+
+
+def track_refiner(**overrides):
+    """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior);
+    `overrides`: `RefinerConfig` fields that replace `TRACK_REFINER`'s (benchmarks).
 
     The one place the tracking default is built; adapt it here when the refiner's API changes."""
     from bronchopt.register.diffrend import DiffRendMethod
     from bronchopt.register.refiner import RefinerConfig
 
-    return DiffRendMethod(RefinerConfig(start_angles_rad=(), sizes=(24, 64), steps=(4, 4)), depth="estimate")
+    return DiffRendMethod(RefinerConfig(**{**TRACK_REFINER, **overrides}), depth="estimate")
 
 

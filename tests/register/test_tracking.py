@@ -42,13 +42,14 @@ def test_blend_toward_is_the_geodesic():
 class _Shift:
     """Moves the prior by `shift` mm along world x and reports `confidence`."""
 
-    def __init__(self, shift=0.0, confidence=float("nan")):
+    def __init__(self, shift=0.0, confidence=float("nan"), direction=(1.0, 0.0, 0.0)):
         self.shift, self.confidence, self.inits = shift, confidence, []
+        self.direction = np.asarray(direction, dtype=np.float64)
 
     def register(self, frame, case, T_init, camera):
         self.inits.append(T_init.copy())
         T = T_init.copy()
-        T[0, 3] += self.shift
+        T[:3, 3] += self.shift * self.direction
         return RegistrationResult(pose=T, trajectory=np.stack([T_init, T]), confidence=self.confidence)
 
 
@@ -59,7 +60,7 @@ def _line(case, n):
     return np.stack([look_along(torch.tensor(q), fwd).numpy() for q in p])
 
 
-def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none")):
+def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0)):
     E = _line(case, n)
     rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
     return E, track_frames(lambda k: rgb, np.arange(n) / 10.0, E, case, camera, method, "fake", config)
@@ -76,8 +77,9 @@ def test_first_frame_from_the_tracker_then_the_prior(small_case, camera):
 
 
 def test_low_confidence_keeps_the_prior_and_reanchors(small_case, camera):
-    m = _Shift(shift=0.5, confidence=0.01)  # below the default min_confidence
-    E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4))
+    m = _Shift(shift=0.5, confidence=0.01)  # below min_confidence
+    E, recs = _run(small_case, camera, m, n=12, config=TrackingConfig(reanchor_after=4, min_confidence=0.1,
+                                                                      anchor_axial_gain=1.0))
     assert not any(r.accepted for r in recs) and all(r.reason == "low confidence" for r in recs)
     assert [k for k, r in enumerate(recs) if r.anchored] == [0, 4, 8]
     assert all(np.allclose(r.pose, E[k]) for k, r in enumerate(recs))  # the tracker's motion only
@@ -116,3 +118,91 @@ def test_track_refiner_is_a_builtin_method():
     assert "track-refiner" in available_methods()
     m = make_method("track-refiner")
     assert isinstance(m, DiffRendMethod) and m.config.start_angles_rad == ()
+
+
+def test_into_lumen_moves_the_centre_inside_and_keeps_the_rotation(small_case):
+    from bronchopt.register.tracking import into_lumen
+
+    b = max(small_case.tree.branches, key=lambda b: b.length)
+    i = len(b.points) // 2
+    tangent = b.points[i + 1] - b.points[i - 1]
+    normal = np.cross(tangent, [0.3, 0.5, 0.8])
+    normal /= np.linalg.norm(normal)
+    T = _pose([0.2, -0.1, 0.3], b.points[i] + (b.radius[i] + 1.5) * normal)  # 1.5 mm outside the wall
+    assert small_case.sdf.sample(T[:3, 3]) > 0
+    margin = min(1.0, 0.5 * b.radius[i])
+    M = into_lumen(T, small_case.sdf, margin)
+    assert small_case.sdf.sample(M[:3, 3]) <= -margin + 0.1
+    assert np.allclose(M[:3, :3], T[:3, :3]) and np.linalg.norm(M[:3, 3] - T[:3, 3]) < b.radius[i] + 1.5
+    inside = _pose([0, 0, 0], b.points[i])  # already deep enough: unchanged
+    assert np.array_equal(into_lumen(inside, small_case.sdf, margin), inside)
+
+
+def test_kept_poses_are_projected_into_the_lumen(small_case, camera):
+    # a method that pushes the pose across the airway, 1 mm a frame, walks it to the wall
+    b = max(small_case.tree.branches, key=lambda b: b.length)
+    side = np.cross(b.points[-1] - b.points[0], [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    cfg = dict(smoothing="none", max_step_mm=5.0, max_correction_mm=100.0, reanchor_after=100)
+    n = int(b.radius.max()) + 4
+    _, off = _run(small_case, camera, _Shift(shift=1.0, direction=side), n=n,
+                  config=TrackingConfig(lumen_margin_mm=None, **cfg))
+    assert max(small_case.sdf.sample(r.pose[:3, 3]) for r in off) > -1.0  # without it: within 1 mm of the wall
+    _, recs = _run(small_case, camera, _Shift(shift=1.0, direction=side), n=n,
+                   config=TrackingConfig(lumen_margin_mm=1.0, **cfg))
+    assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -1.0 + 0.05 for r in recs)
+
+
+def test_damp_axial_scales_only_the_axial_correction():
+    from bronchopt.register.tracking import damp_axial
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0.1], [1.0, 2.0, 3.0])
+    axis = np.array([0.0, 0.0, 1.0])
+    D = damp_axial(reg, prior, axis, 0.25)
+    assert np.allclose(D[:3, 3], [1.0, 2.0, 0.75]) and np.allclose(D[:3, :3], reg[:3, :3])
+    assert np.allclose(damp_axial(reg, prior, -axis, 0.25), D)  # the tangent's sign does not matter
+    assert np.allclose(damp_axial(reg, prior, axis, 1.0), reg)
+
+
+def test_anchored_frames_drop_the_axial_correction(small_case, camera):
+    from bronchopt.register.tracking import CenterlineAxes
+
+    E = _line(small_case, 3)
+    axis = CenterlineAxes(small_case.tree).tangent(E[0][:3, 3])
+    side = np.cross(axis, [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    direction = (axis + side) / np.sqrt(2)  # half along the airway, half across it
+    _, recs = _run(small_case, camera, _Shift(shift=1.0, direction=direction), n=3,
+                   config=TrackingConfig(smoothing="none"))
+    step0 = recs[0].pose[:3, 3] - recs[0].prior[:3, 3]
+    assert abs(step0 @ axis) < 1e-9 and np.isclose(step0 @ side, 1 / np.sqrt(2))  # anchor: across only
+    step1 = recs[1].pose[:3, 3] - recs[1].prior[:3, 3]
+    assert np.allclose(step1, direction)  # later frames keep the whole correction
+
+
+def test_register_hz_registers_every_other_frame_and_carries_the_prior(small_case, camera):
+    m = _Shift(shift=0.2)  # frames at 10 fps, registration at most 5 times a second
+    E, recs = _run(small_case, camera, m, n=8, config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0,
+                                                                     register_hz=5.0))
+    assert len(m.inits) == 4 and [r.reason for r in recs[1::2]] == ["not registered"] * 4
+    for k in range(1, 8, 2):  # a skipped frame is its prior: the last pose moved by the tracker's motion
+        assert np.allclose(recs[k].pose, prior_pose(recs[k - 1].pose, E[k - 1], E[k]))
+    assert not any(r.anchored for r in recs[1:])  # skipped frames do not count towards re-anchoring
+
+
+def test_damp_rotation_keeps_the_centre_and_part_of_the_turn():
+    from bronchopt.register.tracking import damp_rotation
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0.4], [1.0, -2.0, 0.5])
+    D = damp_rotation(reg, prior, 0.5)
+    assert np.allclose(D[:3, 3], reg[:3, 3])
+    assert np.allclose(Rotation.from_matrix(D[:3, :3]).as_rotvec(), [0, 0, 0.2])
+    assert np.allclose(damp_rotation(reg, prior, 1.0), reg)
+    assert np.allclose(damp_rotation(reg, prior, 0.0)[:3, :3], prior[:3, :3])
+
+
+def test_cli_leaves_the_tracking_defaults_to_the_config():
+    from bronchopt.cli import build_parser
+
+    args = build_parser().parse_args(["track", "SEQ", "--out", "OUT"])
+    assert args.min_confidence is None and args.reanchor_after is None and args.smoothing is None
