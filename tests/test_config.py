@@ -72,7 +72,7 @@ def test_literals_are_checked_for_directly_built_configs_too():
     with pytest.raises(ConfigError, match=r"Inner\.mode must be one of"):
         Inner(mode="z")
     with pytest.raises(ConfigError, match="schedule"):
-        TrainConfig(schedule="linear")
+        TrainConfig(schedule="step")
     with pytest.raises(ConfigError, match="depth_source"):
         PoseNetConfig(depth_source="guess")
 
