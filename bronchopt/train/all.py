@@ -20,7 +20,11 @@ the data, writes the exports and the summary, the other ranks wait for it at eac
 
 The last phantom seed is the validation case of every task. A stage whose export already exists is
 skipped, so an interrupted run continues with `bronchopt train all --out RUN` (a stage interrupted
-mid-way restarts from its own checkpoint). Never put a real case in the data: the evaluation case
+mid-way restarts from its own checkpoint). `--stages depth,encoder` runs only the named stages (of
+`STAGES`: data, depth, encoder, encoder_untuned, offsetnet, pose, pose_mlp, pose_untuned,
+pose_mlp_untuned), in the order above; the others are not run, a stage they need must have been run
+before (its export or data in RUN), and weights/ gets the exports that exist. So the stages can be run
+as separate commands, e.g. with updated code in between; train_all.json keeps every stage's seconds. Never put a real case in the data: the evaluation case
 must stay unseen.
 
 Presets: `cpu` (the shipped weights: about 2 hours on 2 cores), `tiny` (a minute: tests and smoke
@@ -36,6 +40,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Sequence
 
 import torch
 
@@ -43,7 +48,11 @@ from bronchopt import fileio
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 
-__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "add_train_all_parser", "SHIPPED_NAMES"]
+__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "add_train_all_parser", "SHIPPED_NAMES", "STAGES"]
+
+# the stages in the order they run
+STAGES = ("data", "depth", "encoder", "encoder_untuned", "offsetnet", "pose", "pose_mlp", "pose_untuned",
+          "pose_mlp_untuned")
 
 # export of each stage -> its name in bronchopt/weights/
 SHIPPED_NAMES = {
@@ -74,6 +83,8 @@ class TrainAllPreset:
         lr: task -> peak learning rate.
         batch: task -> batch size.
         max_pose_pairs_per_case: pairs per case the pose heads train on (0: all).
+        still_share: share of those pairs added again as "still" copies started at (or a tiny
+            perturbation from) the true pose (`PoseTaskConfig.still_share`).
     """
 
     seeds: tuple[int, ...] = (100, 101, 102, 103, 104, 105, 106, 107)
@@ -89,7 +100,8 @@ class TrainAllPreset:
                                               "mlp": 3e-4})
     batch: dict = field(default_factory=lambda: {"depth": 16, "encoder": 32, "offsetnet": 32, "pose": 16,
                                                  "mlp": 32})
-    max_pose_pairs_per_case: int = 600
+    max_pose_pairs_per_case: int = 500
+    still_share: float = 0.2
 
 
 TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
@@ -97,16 +109,20 @@ TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
     "tiny": TrainAllPreset(seeds=(0, 1), generations=3, pairs=24, val_pairs=8, image_size=64, size=32,
                            epochs={"depth": 1, "encoder": 1, "offsetnet": 1, "pose": 1, "mlp": 1},
                            batch={"depth": 8, "encoder": 8, "offsetnet": 8, "pose": 8, "mlp": 8},
-                           max_pose_pairs_per_case=0),
+                           max_pose_pairs_per_case=0, still_share=0.25),
     "paper": TrainAllPreset(size=224, encoder_preset="vits16", pose_preset="paper",
                             epochs={"depth": 20, "encoder": 300, "offsetnet": 50, "pose": 50, "mlp": 50},
                             lr={"depth": 1e-3, "encoder": 1e-4, "offsetnet": 1e-3, "pose": 1e-4, "mlp": 1e-4},
-                            max_pose_pairs_per_case=0),
+                            max_pose_pairs_per_case=0, still_share=0.25),
 }
 
 
-def _stage(log: dict, name: str, export: Path, run, progress_print) -> None:
-    """Run `run()` unless `export` exists; record its seconds in `log`."""
+def _stage(log: dict, name: str, export: Path, run, progress_print, selected: frozenset | None = None) -> None:
+    """Run `run()` unless `export` exists or `name` is not `selected` (None: all); record its seconds in
+    `log`."""
+    if selected is not None and name not in selected:
+        progress_print(f"[train all] {name}: not in --stages, not run")
+        return
     if export.is_file():
         progress_print(f"[train all] {name}: {export} exists, skipped")
         log.setdefault(name, {"skipped": True, "export": str(export)})
@@ -121,10 +137,11 @@ def _stage(log: dict, name: str, export: Path, run, progress_print) -> None:
 
 def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"], threads: int = 2,
               workers: int = 2, dinov3: str | Path | None = None, ship: bool = False, progress: bool = True,
-              log=print, appearance: str = "default") -> dict:
+              log=print, appearance: str = "default", stages: Sequence[str] | None = None) -> dict:
     """Make the phantom data and train every network into `out` (see the module docstring).
 
-    `appearance` is the datasets' look (`make-dataset --appearance`: "default" or "randomized").
+    `appearance` is the datasets' look (`make-dataset --appearance`: "default" or "randomized");
+    `stages` the names (of `STAGES`) to run, None = all.
     Returns train_all.json's content. Raises InputError on bad settings.
     """
     from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
@@ -141,6 +158,9 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
 
     if len(preset.seeds) < 2:
         raise InputError("train all needs at least two phantom seeds (the last one validates).")
+    selected = None if stages is None else frozenset(stages)
+    if selected is not None and (not selected or selected - set(STAGES)):
+        raise InputError(f"--stages takes names of {', '.join(STAGES)}; got {', '.join(sorted(stages)) or 'none'}.")
     # Under torchrun every rank runs the training stages together; rank 0 alone builds the data,
     # writes the summary and copies the weights, and logs.
     main = distributed()[0] == 0
@@ -174,9 +194,12 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
                              pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
                              resume=ds.exists(), progress=progress, look=appearance)
 
-    on_main(build_data)
+    if selected is None or "data" in selected:
+        on_main(build_data)
+        stages.setdefault("data", {"seconds": round(time.perf_counter() - t0, 1)})
+    else:
+        log("[train all] data: not in --stages, not run")
     train_data, val_data = data[:-1], data[-1:]
-    stages.setdefault("data", {"seconds": round(time.perf_counter() - t0, 1)})
 
     def cfg(task: str, **kw) -> TrainConfig:
         return TrainConfig(epochs=preset.epochs[task], batch_size=preset.batch[task], lr=preset.lr[task],
@@ -188,25 +211,27 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     _stage(stages, "depth", runs / "depth" / "depth_net.pt",
            lambda: train_depth(train_data, runs / "depth", val=val_data, train_config=cfg("depth"),
                                task_config=DepthTaskConfig(net=replace(DepthTaskConfig().net, size=preset.size)),
-                               resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress), log)
+                               resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress),
+           log, selected)
     # 3. encoder (InfoNCE), and its untuned twin
     _stage(stages, "encoder", runs / "encoder" / "encoder.pt",
            lambda: train_encoder(train_data, runs / "encoder", val=val_data, train_config=cfg("encoder"),
                                  task_config=EncoderTaskConfig(encoder=enc_config, size=preset.size),
                                  init=dinov3, resume=(runs / "encoder" / "checkpoint.pt").is_file(),
-                                 progress=progress), log)
+                                 progress=progress), log, selected)
 
     def untuned() -> None:
         torch.manual_seed(0)
         save_encoder(BronchoEncoder(enc_config), out / "encoder_untuned.pt",
                      meta={"note": "seeded random initialisation (torch.manual_seed(0)), not trained"})
 
-    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", lambda: on_main(untuned), log)
+    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", lambda: on_main(untuned), log, selected)
     # 4. OffsetNet
     _stage(stages, "offsetnet", runs / "offsetnet" / "offsetnet.pt",
            lambda: train_offsetnet(train_data, runs / "offsetnet", val=val_data, train_config=cfg("offsetnet"),
                                    task_config=OffsetTaskConfig(size=preset.size),
-                                   resume=(runs / "offsetnet" / "checkpoint.pt").is_file(), progress=progress), log)
+                                   resume=(runs / "offsetnet" / "checkpoint.pt").is_file(), progress=progress),
+           log, selected)
     # 5. pose heads on each encoder
     net = PoseNetConfig.preset(preset.pose_preset, feature_dim=enc_config.dim)
     grid = preset.size // enc_config.patch_size
@@ -216,12 +241,12 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
                                     ("pose_untuned", out / "encoder_untuned.pt", "poseopt"),
                                     ("pose_mlp_untuned", out / "encoder_untuned.pt", "mlp")):
         task = PoseTaskConfig(head=head, net=net, mlp=mlp, size=preset.size,
-                              max_pairs_per_case=preset.max_pose_pairs_per_case)
+                              max_pairs_per_case=preset.max_pose_pairs_per_case, still_share=preset.still_share)
         key = "pose" if head == "poseopt" else "mlp"
         _stage(stages, run_name, runs / run_name / "pose_net.pt",
                lambda run_name=run_name, encoder=encoder, task=task, key=key: train_pose(
                    train_data, runs / run_name, encoder, val=val_data, train_config=cfg(key), task_config=task,
-                   resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress), log)
+                   resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress), log, selected)
         if main:
             fileio.write_json(summary_path, summary)
     if not main:
@@ -230,15 +255,17 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     # 6. the exports under their shipped names (rank 0)
     weights = out / "weights"
     weights.mkdir(exist_ok=True)
-    for src, name in SHIPPED_NAMES.items():
+    made = {src: name for src, name in SHIPPED_NAMES.items() if (out / src).is_file()}  # all, unless --stages
+    for src, name in made.items():
         shutil.copyfile(out / src, weights / name)
-    summary["weights"] = {name: (weights / name).stat().st_size for name in SHIPPED_NAMES.values()}
+    summary["weights"] = {name: (weights / name).stat().st_size for name in made.values()}
     summary["weights_bytes"] = sum(summary["weights"].values())
+    summary["missing"] = sorted(set(SHIPPED_NAMES.values()) - set(made.values()))
     summary["train_seconds"] = round(sum(s.get("seconds", 0.0) for s in stages.values()), 1)
     if ship:
         from bronchopt.models.checkpoint import WEIGHTS_DIR
 
-        for name in SHIPPED_NAMES.values():
+        for name in made.values():
             shutil.copyfile(weights / name, WEIGHTS_DIR / name)
         summary["shipped_to"] = str(WEIGHTS_DIR)
     fileio.write_json(summary_path, summary)
@@ -271,6 +298,9 @@ def add_train_all_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ship", action="store_true", help="also copy the weights into bronchopt/weights/")
     p.add_argument("--appearance", choices=("default", "randomized"), default="default",
                    help="look of the training renders (make-dataset --appearance; default: default)")
+    p.add_argument("--stages", metavar="NAME,...",
+                   help="run only these stages (of " + ", ".join(STAGES) + "); the others are not run, what they "
+                        "make must exist already (default: every stage)")
     p.set_defaults(func=run_train_all)
     return p
 
@@ -280,11 +310,15 @@ def run_train_all(args: argparse.Namespace) -> None:
         raise InputError("--threads and --workers must be at least 1.")
     from bronchopt.train.loop import distributed
 
+    stages = None if args.stages is None else [n.strip() for n in args.stages.split(",") if n.strip()]
     s = train_all(args.out, TRAIN_ALL_PRESETS[args.preset], threads=args.threads, workers=args.workers,
-                  dinov3=args.dinov3, ship=args.ship, appearance=args.appearance)
+                  dinov3=args.dinov3, ship=args.ship, appearance=args.appearance, stages=stages)
     if distributed()[0] != 0:
         return
     mb = s["weights_bytes"] / 2 ** 20
     where = s.get("shipped_to", Path(args.out) / "weights")
-    print(f"trained every network in {s['train_seconds'] / 60:.1f} min; {mb:.1f} MB of weights -> {where} "
+    what = "every network" if not s["missing"] else f"{len(s['weights'])} of {len(SHIPPED_NAMES)} networks"
+    print(f"trained {what} in {s['train_seconds'] / 60:.1f} min; {mb:.1f} MB of weights -> {where} "
           f"(per-stage times in {Path(args.out) / 'train_all.json'})")
+    if s["missing"]:
+        print(f"not made yet (--stages): {', '.join(s['missing'])}")

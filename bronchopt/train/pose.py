@@ -20,6 +20,14 @@ paper weights); `d(T)`: the case mesh's differentiable depth (`DepthRenderer`) a
 the render term pulls the pose through the depth's exact pose derivative; `d(T_gt)` is rendered once
 per pair at dataset build. `render_size = 0` drops the render term.
 
+**Standing still** (`still_share`): a head trained only on perturbed starts never sees a start at the
+truth, so at an already-refined pose it still takes a step of the size it learned. With `still_share
+> 0` a share of the training pairs is added again as "still" copies: `T_init := T_gt` and `depth_init :=`
+the true depth of the frame (the dataset's `depths/`), so the loss asks for a zero step; a share
+`still_jitter` of those copies starts instead a tiny perturbation away (uniform per axis within
+`still_trans_mm` / `still_rot_rad`, like a refiner's output), its depth cast with the case's
+`Raycaster` at build. Validation pairs get no copies (their figures stay comparable between runs).
+
 Run folder (see `train/loop.py`) plus `pose_net.pt` (the best epoch's weights in float16, read by
 `models.pose_head.load_pose_head`; copy it to `bronchopt/weights/` to ship it) and `pose_net.json` (how
 it was made).
@@ -41,6 +49,7 @@ from tqdm import tqdm
 from bronchopt import fileio
 from bronchopt.config import check_literals
 from bronchopt.dataset.reader import BenchmarkDataset
+from bronchopt.dataset.sampling import apply_perturbation
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, translation_distance
@@ -76,6 +85,11 @@ class PoseTaskConfig:
         render_size: side of the depth maps of the render loss (0: no render term).
         loss: the pose loss weights (paper values).
         max_pairs_per_case: use at most this many pairs of each case (0: all), spread evenly.
+        still_share: add this share of the training pairs again as "still" copies that start at (or,
+            for `still_jitter` of them, a tiny perturbation from) the true pose (0: none; see the
+            module docstring).
+        still_jitter: share of the still copies perturbed by at most `still_trans_mm` (mm, per axis)
+            and `still_rot_rad` (rad, per axis) instead of starting exactly at the truth.
     """
 
     head: Literal["poseopt", "mlp"] = "poseopt"
@@ -85,11 +99,19 @@ class PoseTaskConfig:
     render_size: int = 48
     loss: PoseLossConfig = field(default_factory=PoseLossConfig)
     max_pairs_per_case: int = 0
+    still_share: float = 0.0
+    still_jitter: float = 0.5
+    still_trans_mm: float = 0.3
+    still_rot_rad: float = 0.015
 
     def __post_init__(self) -> None:
         check_literals(self)
         if self.size < 8 or self.render_size < 0 or self.max_pairs_per_case < 0:
             raise InputError("size must be >= 8, render_size and max_pairs_per_case >= 0.")
+        if not (0.0 <= self.still_share <= 1.0 and 0.0 <= self.still_jitter <= 1.0):
+            raise InputError("still_share and still_jitter must lie in [0, 1].")
+        if self.still_trans_mm < 0 or self.still_rot_rad < 0:
+            raise InputError("still_trans_mm and still_rot_rad must be >= 0.")
         if 0 < self.render_size <= 32:
             raise InputError(f"render_size must be 0 (no render loss) or above 32 px for 5-level MS-SSIM, got "
                              f"{self.render_size}.")
@@ -123,16 +145,21 @@ class PoseFeaturePairs(Dataset):
     depth_init (S, S) mm; depth_gt (R, R) mm at the true pose (R = `render_size`, absent when 0);
     T_gt, T_init (4, 4) float64; case (int, an index into `renderers`).
 
+    With `still` (a `PoseTaskConfig` with `still_share > 0`) the dataset pairs are followed by their
+    still copies (module docstring); `self.still` (N,) bool marks them, `self.pairs[i]` is the source
+    pair of item i.
+
     Args:
         datasets, cases: the folders and, per folder, the case names to use (None = all).
         encoder: the frozen encoder (eval mode).
         size, render_size, max_pairs_per_case: as in `PoseTaskConfig`.
         progress: progress bar while encoding.
+        still: settings of the still copies (None: none); `seed` seeds which pairs and perturbations.
     """
 
     def __init__(self, datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[str] | None],
                  encoder: BronchoEncoder, size: int, render_size: int, max_pairs_per_case: int = 0,
-                 progress: bool = True) -> None:
+                 progress: bool = True, still: "PoseTaskConfig | None" = None, seed: int = 0) -> None:
         self.size, self.render_size = size, render_size
         self.renderers: list[DepthRenderer] = []
         self.camera: Camera | None = None
@@ -152,25 +179,43 @@ class PoseFeaturePairs(Dataset):
                 if max_pairs_per_case and len(pairs) > max_pairs_per_case:
                     pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, max_pairs_per_case).round().astype(int)]
                 items += [(ds, name, p) for p in pairs]
-        self.pairs = items
-        n = len(items)
+        rng = np.random.default_rng(seed)
+        n_data = len(items)
+        n_still = int(round(still.still_share * n_data)) if still is not None else 0
+        still_of = np.sort(rng.choice(n_data, n_still, replace=False)) if n_still else np.zeros(0, dtype=int)
+        jittered = rng.random(n_still) < (still.still_jitter if still is not None else 0.0)
+        self.pairs = items + [items[j] for j in still_of]
+        n = len(self.pairs)
+        self.still = torch.zeros(n, dtype=torch.bool)
+        self.still[n_data:] = True
         rgb = torch.zeros(n, 3, size, size, dtype=torch.uint8)
         self.depth_init = torch.zeros(n, size, size, dtype=torch.float16)
         self.T_gt = torch.zeros(n, 4, 4, dtype=torch.float64)
         self.T_init = torch.zeros(n, 4, 4, dtype=torch.float64)
         self.case = torch.zeros(n, dtype=torch.int64)
         keys: dict[tuple[str, str], int] = {}
-        for i, (ds, name, p) in enumerate(tqdm(items, desc="load pairs", disable=not progress, leave=False)):
+        for i, (ds, name, p) in enumerate(tqdm(self.pairs, desc="load pairs", disable=not progress, leave=False)):
             case = ds.cases[name]
             key = (str(ds.root), name)
             if key not in keys:
                 keys[key] = len(self.renderers)
                 self.renderers.append(DepthRenderer(Raycaster.from_mesh(case.anatomy().mesh, robust=False)))
-            rgb[i] = resize_frame(case.image(p.frame_id), size)
-            self.depth_init[i] = resize_depth(torch.from_numpy(case.init_depth(p.pair_id)), size).half()
-            self.T_gt[i] = torch.tensor(np.array(case.poses[p.frame_id], dtype=np.float64))
-            self.T_init[i] = torch.tensor(np.array(p.T_init, dtype=np.float64))
             self.case[i] = keys[key]
+            T_gt = np.array(case.poses[p.frame_id], dtype=np.float64)
+            self.T_gt[i] = torch.tensor(T_gt)
+            if i >= n_data and jittered[i - n_data]:  # a tiny perturbation of the truth, its depth cast now
+                omega = rng.uniform(-still.still_rot_rad, still.still_rot_rad, 3)
+                dt = rng.uniform(-still.still_trans_mm, still.still_trans_mm, 3)
+                T_init = apply_perturbation(T_gt, omega, dt)
+                depth = self.renderers[keys[key]].raycaster.cast(T_init, case.camera).depth[0]
+            elif i >= n_data:  # exactly at the truth: the frame's own depth
+                T_init, depth = T_gt, torch.from_numpy(case.depth(p.frame_id))
+            else:
+                T_init = np.array(p.T_init, dtype=np.float64)
+                depth = torch.from_numpy(case.init_depth(p.pair_id))
+            rgb[i] = resize_frame(case.image(p.frame_id), size)
+            self.depth_init[i] = resize_depth(depth, size).half()
+            self.T_init[i] = torch.tensor(T_init)
         self.F_I, self.F_d = encode_pairs(encoder, uint8_to_float(rgb), self.depth_init.float())
         self.depth_gt = None
         if render_size:
@@ -312,7 +357,7 @@ def train_pose(
     threads = torch.get_num_threads()
     torch.set_num_threads(train_config.threads)  # encoding the features; `fit` sets its own
     try:
-        train_pairs = PoseFeaturePairs(train_sets, train_cases, *args)
+        train_pairs = PoseFeaturePairs(train_sets, train_cases, *args, still=task_config, seed=train_config.seed)
         val_pairs = PoseFeaturePairs(val_sets, val_cases, *args) if val_sets else None
     finally:
         torch.set_num_threads(threads)
@@ -327,7 +372,8 @@ def train_pose(
     task = PoseTask(task_config, train_pairs.feature_camera, renderers, render_camera)
     config = {"task": "pose", "train": asdict(train_config), "pose": task_config.to_dict(), **enc_info,
               "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
-              "pairs": {"train": len(train_pairs), "val": len(val_pairs) if val_pairs else 0}}
+              "pairs": {"train": len(train_pairs), "train_still": int(train_pairs.still.sum()),
+                        "val": len(val_pairs) if val_pairs else 0}}
     torch.manual_seed(train_config.seed)
     net = task_config.build()
     loop = FeatureLoop(net)  # the head's loop through `forward`, so that DDP can wrap it
@@ -365,13 +411,17 @@ def add_train_pose_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--render-size", type=int, default=PoseTaskConfig().render_size,
                    help=f"side of the render-loss depth maps, 0 = no render term (default {PoseTaskConfig().render_size})")
     p.add_argument("--max-pairs-per-case", type=int, default=0, help="use at most this many pairs per case (0: all)")
+    p.add_argument("--still-share", type=float, default=PoseTaskConfig().still_share,
+                   help="add this share of the training pairs again, started at (or a tiny perturbation from) "
+                        f"the true pose, so the head learns to stand still (default {PoseTaskConfig().still_share})")
     p.set_defaults(func=run_train_pose)
     return p
 
 
 def run_train_pose(args: argparse.Namespace) -> None:
     train_config = loop_config(args)
-    task = PoseTaskConfig(head=args.head, render_size=args.render_size, max_pairs_per_case=args.max_pairs_per_case)
+    task = PoseTaskConfig(head=args.head, render_size=args.render_size, max_pairs_per_case=args.max_pairs_per_case,
+                          still_share=args.still_share)
     meta = train_pose(args.data, args.out, args.encoder, val=args.val, train_config=train_config, task_config=task,
                       resume=args.resume)
     if distributed()[0] != 0:  # rank 0 reports

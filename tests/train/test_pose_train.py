@@ -154,3 +154,48 @@ def test_input_errors(tiny_depth_data, encoder_file, tmp_path):
         train_pose([tmp_path / "missing"], tmp_path / "b", encoder_file, progress=False)
     with pytest.raises(InputError):
         load_pose_head(tmp_path / "nothing.pt")
+
+
+def test_still_copies_start_at_the_truth_with_its_depth(tiny_depth_data, encoder_file):
+    from bronchopt.geometry.se3 import rotation_angle, translation_distance
+    from bronchopt.images import resize_depth
+    from bronchopt.models.encoder import load_encoder
+
+    ds = load_dataset(tiny_depth_data)
+    still = PoseTaskConfig(net=NET, mlp=MLP, size=32, render_size=40, still_share=0.5, still_jitter=0.5)
+    p = PoseFeaturePairs([ds], [None], load_encoder(encoder_file), size=32, render_size=40, progress=False,
+                         still=still, seed=0)
+    assert len(p) == 24 + 12 and int(p.still.sum()) == 12 and not p.still[:24].any()
+    gap_t = translation_distance(p.T_init, p.T_gt)
+    gap_r = rotation_angle(p.T_init[:, :3, :3], p.T_gt[:, :3, :3])
+    same = torch.tensor([torch.equal(a, b) for a, b in zip(p.T_init, p.T_gt)])
+    assert not same[:24].any()  # the dataset's own pairs are perturbed
+    exact = p.still & same
+    jittered = p.still & ~exact
+    assert exact.sum() >= 1 and jittered.sum() >= 1
+    assert (gap_t[jittered] <= 0.3 * 3 ** 0.5 + 1e-9).all() and (gap_r[jittered] <= 0.015 * 3 ** 0.5 + 1e-9).all()
+    for i in torch.nonzero(p.still).squeeze(1).tolist():
+        _, name, pair = p.pairs[i]
+        case = ds.cases[name]
+        true_depth = resize_depth(torch.from_numpy(case.depth(pair.frame_id)), 32).half()
+        if exact[i]:  # the frame's own true depth
+            assert torch.equal(p.depth_init[i], true_depth)
+        else:  # cast at the tiny perturbation: close to the truth's depth, not equal to it
+            valid = (p.depth_init[i] > 0) & (true_depth > 0)
+            assert valid.float().mean() > 0.5 and not torch.equal(p.depth_init[i], true_depth)
+            rel = (p.depth_init[i][valid].float() / true_depth[valid].float()).log().abs().median()
+            assert rel < 0.2
+    # the frame (its features) is the pair's own
+    src = {id(pr): j for j, (_, _, pr) in enumerate(p.pairs[:24])}
+    i = int(torch.nonzero(p.still)[0])
+    assert torch.equal(p.F_I[i], p.F_I[src[id(p.pairs[i][2])]])
+    with pytest.raises(InputError, match="still_share"):
+        PoseTaskConfig(still_share=1.5)
+
+
+def test_train_pose_with_still_copies_runs(tiny_depth_data, encoder_file, tmp_path):
+    task = PoseTaskConfig(net=NET, mlp=MLP, size=32, render_size=40, still_share=0.25)
+    meta = train_pose([tiny_depth_data], tmp_path / "still", encoder_file,
+                      train_config=TrainConfig(epochs=1, batch_size=8), task_config=task, progress=False)
+    assert meta["config"]["pairs"]["train_still"] > 0 and meta["config"]["pose"]["still_share"] == 0.25
+    assert (tmp_path / "still" / "pose_net.pt").is_file()

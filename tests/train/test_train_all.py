@@ -52,3 +52,18 @@ def test_tiny_train_all_makes_every_network_and_resumes(tmp_path, capsys):
     again = train_all(out, TRAIN_ALL_PRESETS["tiny"], threads=1, workers=1, progress=False, log=lambda _: None)
     assert again["stages"]["pose"] == summary["stages"]["pose"]
     assert again["weights"] == summary["weights"]
+
+
+def test_stages_runs_only_the_named_stages(tmp_path, capsys):
+    out = tmp_path / "run"
+    # encoder_untuned needs no data: --stages skips the data stage and every other network
+    assert main(["train", "all", "--preset", "tiny", "--out", str(out), "--threads", "1",
+                 "--stages", "encoder_untuned"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 of 8 networks" in printed and "not made yet" in printed
+    summary = json.loads((out / "train_all.json").read_text())
+    assert set(summary["stages"]) == {"encoder_untuned"} and not (out / "data").exists()
+    assert set(summary["weights"]) == {"encoder_untuned.pt"}
+    assert set(summary["missing"]) == set(SHIPPED_NAMES.values()) - {"encoder_untuned.pt"}
+    assert main(["train", "all", "--preset", "tiny", "--out", str(out), "--stages", "depth,nope"]) == 2
+    assert "--stages" in capsys.readouterr().err
