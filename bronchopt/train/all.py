@@ -205,33 +205,36 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
         return TrainConfig(epochs=preset.epochs[task], batch_size=preset.batch[task], lr=preset.lr[task],
                            threads=threads, **kw)
 
+    def stage(name: str, export: Path, run) -> None:  # run it (or not), then save the summary
+        _stage(stages, name, export, run, log, selected)
+        if main:
+            fileio.write_json(summary_path, summary)
+
     runs = out / "runs"
     enc_config = EncoderConfig.preset(preset.encoder_preset)
     # 2. depth network
-    _stage(stages, "depth", runs / "depth" / "depth_net.pt",
+    stage("depth", runs / "depth" / "depth_net.pt",
            lambda: train_depth(train_data, runs / "depth", val=val_data, train_config=cfg("depth"),
                                task_config=DepthTaskConfig(net=replace(DepthTaskConfig().net, size=preset.size)),
-                               resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress),
-           log, selected)
+                               resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress))
     # 3. encoder (InfoNCE), and its untuned twin
-    _stage(stages, "encoder", runs / "encoder" / "encoder.pt",
+    stage("encoder", runs / "encoder" / "encoder.pt",
            lambda: train_encoder(train_data, runs / "encoder", val=val_data, train_config=cfg("encoder"),
                                  task_config=EncoderTaskConfig(encoder=enc_config, size=preset.size),
                                  init=dinov3, resume=(runs / "encoder" / "checkpoint.pt").is_file(),
-                                 progress=progress), log, selected)
+                                 progress=progress))
 
     def untuned() -> None:
         torch.manual_seed(0)
         save_encoder(BronchoEncoder(enc_config), out / "encoder_untuned.pt",
                      meta={"note": "seeded random initialisation (torch.manual_seed(0)), not trained"})
 
-    _stage(stages, "encoder_untuned", out / "encoder_untuned.pt", lambda: on_main(untuned), log, selected)
+    stage("encoder_untuned", out / "encoder_untuned.pt", lambda: on_main(untuned))
     # 4. OffsetNet
-    _stage(stages, "offsetnet", runs / "offsetnet" / "offsetnet.pt",
+    stage("offsetnet", runs / "offsetnet" / "offsetnet.pt",
            lambda: train_offsetnet(train_data, runs / "offsetnet", val=val_data, train_config=cfg("offsetnet"),
                                    task_config=OffsetTaskConfig(size=preset.size),
-                                   resume=(runs / "offsetnet" / "checkpoint.pt").is_file(), progress=progress),
-           log, selected)
+                                   resume=(runs / "offsetnet" / "checkpoint.pt").is_file(), progress=progress))
     # 5. pose heads on each encoder
     net = PoseNetConfig.preset(preset.pose_preset, feature_dim=enc_config.dim)
     grid = preset.size // enc_config.patch_size
@@ -243,12 +246,10 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
         task = PoseTaskConfig(head=head, net=net, mlp=mlp, size=preset.size,
                               max_pairs_per_case=preset.max_pose_pairs_per_case, still_share=preset.still_share)
         key = "pose" if head == "poseopt" else "mlp"
-        _stage(stages, run_name, runs / run_name / "pose_net.pt",
+        stage(run_name, runs / run_name / "pose_net.pt",
                lambda run_name=run_name, encoder=encoder, task=task, key=key: train_pose(
                    train_data, runs / run_name, encoder, val=val_data, train_config=cfg(key), task_config=task,
-                   resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress), log, selected)
-        if main:
-            fileio.write_json(summary_path, summary)
+                   resume=(runs / run_name / "checkpoint.pt").is_file(), progress=progress))
     if not main:
         return summary
 
