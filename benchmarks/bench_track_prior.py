@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_lines, write_results  # noqa: E402
+from common import machine_lines, stage_ms, write_results  # noqa: E402
 
 from bronchopt.eval.metrics import translation_error_mm  # noqa: E402
 from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
@@ -88,12 +88,7 @@ def row(label: str, seq, case, records) -> str:
     m = trajectory_metrics(P, seq.gt, seq.times, case.sdf, case.tree, seq.target)
     k = trajectory_metrics(seq.tracker, seq.gt, seq.times, case.sdf, case.tree, seq.target)
     worse = np.mean(translation_error_mm(P, seq.gt) > translation_error_mm(seq.tracker, seq.gt) + 0.1)
-    rest = records[1:]
-    ms = float(np.mean([r.ms for r in rest]))
-    stages: dict[str, float] = {}
-    for r in rest:
-        for key, v in r.timings.items():
-            stages[key] = stages.get(key, 0.0) + 1000.0 * v / len(rest)
+    ms, stages = stage_ms(records)
     st = ", ".join(f"{a[:-2] if a.endswith('_s') else a} {b:.1f}" for a, b in stages.items())
     acc = np.mean([r.accepted for r in records])
     return (f"| {label} | {k['ate_mm']['rmse']:.2f} | {m['ate_mm']['rmse']:.2f} / {m['ate_mm']['mean']:.2f} | "

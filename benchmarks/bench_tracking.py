@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_lines, write_results  # noqa: E402
+from common import machine_lines, stage_ms, write_results  # noqa: E402
 
 from bronchopt.register.base import make_method  # noqa: E402
 from bronchopt.register.tracking import TrackingConfig, track_frames  # noqa: E402
@@ -49,12 +49,7 @@ def track_once(seq_dir: Path, method_name: str, config: TrackingConfig) -> tuple
     case = seq.case()
     method = make_method(method_name)
     records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, method, method_name, config)
-    rest = records[1:]
-    ms = float(np.mean([r.ms for r in rest]))
-    stages: dict[str, float] = {}
-    for r in rest:
-        for key, v in r.timings.items():
-            stages[key] = stages.get(key, 0.0) + 1000.0 * v / len(rest)
+    ms, stages = stage_ms(records)
     return np.stack([r.pose for r in records]), 1000.0 / ms, stages
 
 

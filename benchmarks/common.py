@@ -52,3 +52,15 @@ def write_results(text: str, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
     print(f"written to {path}")
+
+
+def stage_ms(records) -> tuple[float, dict[str, float]]:
+    """Mean ms per frame and mean ms per stage of tracked frames (`TrackRecord`s, the first frame left
+    out: it pays the case set-up)."""
+    rest = records[1:]
+    ms = float(np.mean([r.ms for r in rest]))
+    stages: dict[str, float] = {}
+    for r in rest:
+        for key, v in r.timings.items():
+            stages[key] = stages.get(key, 0.0) + 1000.0 * v / len(rest)
+    return ms, stages
