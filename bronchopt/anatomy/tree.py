@@ -19,6 +19,13 @@ from bronchopt import fileio
 from bronchopt.errors import InputError
 
 
+def unit_tangents(points: np.ndarray) -> np.ndarray:
+    """(M, 3) unit tangents of a polyline `points (M, 3)` mm, M >= 2 (central differences, one-sided at
+    the ends); near zero where the points do not move (repeated points)."""
+    t = np.gradient(np.asarray(points, dtype=np.float64), axis=0)
+    return t / np.linalg.norm(t, axis=1, keepdims=True).clip(1e-12)
+
+
 @dataclass
 class Branch:
     """One airway segment between two bifurcations (or a bifurcation and a terminal end).

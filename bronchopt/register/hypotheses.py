@@ -24,7 +24,7 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from bronchopt.anatomy.tree import AirwayTree
+from bronchopt.anatomy.tree import AirwayTree, unit_tangents
 from bronchopt.geometry.se3 import look_along, rotation_angle
 
 
@@ -75,8 +75,7 @@ class CenterlineGraph:
             arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
             keep = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1] + 1e-9, spacing_mm)).clip(0, len(P) - 1))
             keep = np.unique(np.r_[keep, len(P) - 1])
-            T = np.gradient(P, axis=0) if len(P) > 1 else np.array([[0.0, 0.0, 1.0]])
-            T = T / np.linalg.norm(T, axis=1, keepdims=True).clip(1e-12)
+            T = unit_tangents(P) if len(P) > 1 else np.array([[0.0, 0.0, 1.0]])
             start = sum(len(p) for p in pts)
             pts.append(P[keep])
             tangents.append(T[keep])

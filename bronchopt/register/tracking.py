@@ -40,6 +40,7 @@ from typing import Callable, Literal
 import numpy as np
 import torch
 
+from bronchopt.anatomy.tree import unit_tangents
 from bronchopt.config import check_literals
 from bronchopt.errors import InputError
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
@@ -182,9 +183,8 @@ class CenterlineAxes:
         for b in tree.branches:
             if len(b.points) < 2:
                 continue
-            g = np.gradient(np.asarray(b.points, dtype=np.float64), axis=0)
             pts.append(b.points)
-            tangents.append(g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9))
+            tangents.append(unit_tangents(b.points))
         self._kd = cKDTree(np.concatenate(pts))
         self._tangents = np.concatenate(tangents)
 

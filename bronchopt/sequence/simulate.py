@@ -36,7 +36,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from bronchopt import __version__, fileio
 from bronchopt.anatomy.sdf import SDFGrid
-from bronchopt.anatomy.tree import AirwayTree
+from bronchopt.anatomy.tree import AirwayTree, unit_tangents
 from bronchopt.case import Case, load_case
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA, Camera
@@ -171,8 +171,7 @@ def scope_path(tree: AirwayTree, sdf: SDFGrid, target_mm: np.ndarray | None, rng
 
 def path_frames(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tangent and two normals along a polyline by parallel transport: (t, n1, n2), each (M, 3)."""
-    t = np.gradient(points, axis=0)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    t = unit_tangents(points)
     n1 = np.zeros_like(t)
     a = np.eye(3)[int(np.argmin(np.abs(t[0])))]
     n1[0] = a - a @ t[0] * t[0]

@@ -50,3 +50,15 @@ def test_centerline_of_a_y(y_case):
     body = trachea.points[(trachea.points[:, 2] < 95) & (trachea.points[:, 2] > 60)]
     assert np.abs(body[:, :2] - [30.0, 20.0]).max() < 0.5
     assert (sdf.sample(tree.all_points()) < 0).all()
+
+
+def test_unit_tangents_of_a_polyline():
+    from bronchopt.anatomy.tree import unit_tangents
+
+    arc = np.array([[0.0, 0, 0], [1, 0, 0], [2, 1, 0], [2, 2, 0]])
+    t = unit_tangents(arc)
+    np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1.0)
+    np.testing.assert_allclose(t[0], [1, 0, 0])
+    np.testing.assert_allclose(t[-1], [0, 1, 0])
+    np.testing.assert_allclose(t[1], np.array([1, 0.5, 0]) / np.linalg.norm([1, 0.5, 0]))
+    assert np.all(unit_tangents(np.zeros((3, 3))) == 0)  # no motion: no direction, and no NaN
