@@ -26,10 +26,12 @@ relative to the score's noise.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 
+from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.images import detect_fov_mask, resize_mask
 from bronchopt.losses.render import logdepth_render_loss
@@ -65,7 +67,7 @@ class VerifierConfig:
     """a frame whose grey level varies less than this (std, 0-255) carries no evidence."""
     dark_level: float = 8.0
     """a frame whose pixels are at most this (or at least 255 minus it) on 99 % carries no evidence."""
-    fov: str = "off"
+    fov: Literal["detect", "off"] = "off"
     """the scope's field of view when the frame brings none (`Frame.fov_mask`, e.g. from a sequence's
     calibrated `fov_radius_px`, is always used): `detect`, the black surround connected to the border
     (`images.detect_fov_mask`); `off`, every pixel counts. Outside the field of view the depth
@@ -83,8 +85,7 @@ class VerifierConfig:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
         if not self.max_score > 0:
             raise ValueError("max_score must be > 0 (inf: off)")
-        if self.fov not in ("detect", "off"):
-            raise ValueError(f"fov must be 'detect' or 'off', got {self.fov!r}")
+        check_literals(self)
 
 
 @dataclass(frozen=True)
@@ -221,7 +222,7 @@ class Verifier:
     def _shading(self, T: torch.Tensor, rgb: np.ndarray, level) -> torch.Tensor:
         """(B,) robust scale-invariant log difference between the predicted irradiance
         `cos(incidence) / r^2` of a point light at the camera centre and the frame's linear grey level
-        at `camera`'s size (clipped pixels are unknown)."""
+        at the `level`'s camera size (clipped pixels and those outside its field of view are unknown)."""
         from bronchopt.images import rgb_to_tensor
 
         camera = level.camera

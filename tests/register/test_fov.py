@@ -4,6 +4,7 @@ verifier's score and the refiner's loss."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from bronchopt.images import detect_fov_mask, fov_disc, resize_mask
 from bronchopt.register.base import Frame
@@ -66,3 +67,10 @@ def test_the_evidence_takes_the_frames_mask_or_detects_one_when_asked(small_case
     np.testing.assert_array_equal(detect.evidence(depth, np.eye(4), frame).mask, detect_fov_mask(rgb))
     given = Frame(case="c", frame_id=0, rgb=rgb, fov_mask=disc)  # a calibrated mask is always used
     np.testing.assert_array_equal(off.evidence(depth, np.eye(4), given).mask, disc)
+
+
+def test_an_unknown_fov_setting_is_refused():
+    from bronchopt.config import ConfigError
+
+    with pytest.raises(ConfigError, match="VerifierConfig.fov"):
+        VerifierConfig(fov="auto")
