@@ -86,3 +86,18 @@ def test_centerline_points_without_a_tangent_give_no_hypothesis(small_case):
     hyp.graph.tangents[:] = 0.0  # as repeated points give (ATM_001 has some)
     assert np.isfinite(before).all() and len(before) > 0
     assert len(hyp.candidates(T0)) == 0
+
+
+def test_the_refiner_losses_reused_as_scores_are_the_verifiers_scores(small_case, camera):
+    """`CaseParts.scores_are_losses` lets the methods pass the refiner's losses of T_init and of its
+    result to the verifier as known scores: they must be what the verifier would compute."""
+    method = DiffRendMethod(**VARIANTS["diffrend-oracle"])
+    parts = method.parts_for(small_case)[0]
+    assert parts.scores_are_losses
+    T_gt = centerline_poses(small_case, n=1, seed=44)[0]
+    d = true_depth(parts.refiner.renderer, T_gt, camera)
+    T0 = _far(T_gt, 2.0, 0.2, seed=5)
+    ev = Evidence(d, T0)
+    result = parts.refine(ev, camera)
+    scores = parts.verifier.score(np.stack([T0, result.pose]), ev, camera)
+    np.testing.assert_allclose(result.losses[[0, -1]], scores, rtol=1e-5)
