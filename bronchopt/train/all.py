@@ -24,8 +24,8 @@ mid-way restarts from its own checkpoint). `--stages depth,encoder` runs only th
 `STAGES`: data, depth, encoder, encoder_untuned, offsetnet, pose, pose_mlp, pose_untuned,
 pose_mlp_untuned), in the order above; the others are not run, a stage they need must have been run
 before (its export or data in RUN), and weights/ gets the exports that exist. So the stages can be run
-as separate commands, e.g. with updated code in between; train_all.json keeps every stage's seconds. Never put a real case in the data: the evaluation case
-must stay unseen.
+as separate commands, e.g. with updated code in between; train_all.json keeps every stage's seconds.
+Never put a real case in the data: the evaluation case must stay unseen.
 
 Presets: `cpu` (the shipped weights: about 2 hours on 2 cores), `tiny` (a minute: tests and smoke
 runs), `paper` (ViT-S/16 at 224 px, paper epochs; initialise from an official DINOv3 file with
