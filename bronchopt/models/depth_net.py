@@ -205,6 +205,19 @@ def save_depth_net(net: DepthNet, path: str | Path, meta: dict | None = None, ha
     save_checkpoint(net, path, CHECKPOINT_FORMAT, asdict(net.config), meta, half)
 
 
+def load_depth_net(path: str | Path | None = None) -> DepthNet:
+    """Load a `DepthNet` checkpoint (CPU, eval mode): a file written by `save_depth_net`; None = the
+    checkpoint shipped in `bronchopt/weights/depth_net.pt`.
+
+    Raises:
+        InputError: the file is missing or is not a depth-network checkpoint.
+    """
+    path = SHIPPED_CHECKPOINT if path is None else Path(path)
+    net, _ = build_from_checkpoint(path, CHECKPOINT_FORMAT, "depth-network", "bronchopt train depth",
+                                   lambda c: DepthNet(from_dict(DepthNetConfig, c)))
+    return net
+
+
 def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
     """Load a `DepthNet` checkpoint as a `DepthEstimator` (CPU, eval mode, no gradient).
 
@@ -214,8 +227,5 @@ def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
     Raises:
         InputError: the file is missing or is not a depth-network checkpoint.
     """
-    path = SHIPPED_CHECKPOINT if path is None else Path(path)
-    net, _ = build_from_checkpoint(path, CHECKPOINT_FORMAT, "depth-network", "bronchopt train depth",
-                                   lambda c: DepthNet(from_dict(DepthNetConfig, c)))
-    return DepthNetEstimator(net)
+    return DepthNetEstimator(load_depth_net(path))
 

@@ -40,7 +40,7 @@ from torch import nn
 from bronchopt import fileio
 from bronchopt.errors import InputError
 from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
-from bronchopt.models.depth_net import DepthNet, DepthNetConfig, save_depth_net
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, load_depth_net, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
 from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
 from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
@@ -142,6 +142,7 @@ def train_depth(
     val: Sequence[str | Path] | None = None,
     train_config: TrainConfig = TrainConfig(),
     task_config: DepthTaskConfig = DepthTaskConfig(),
+    init: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
     stop_after_steps: int | None = None,
@@ -154,13 +155,15 @@ def train_depth(
         val: validation dataset folders; None = hold out the last case of the last `data` folder when
             the data have at least two cases, else no validation (the last epoch is exported).
         train_config, task_config: the loop's and the task's settings.
-        resume: continue the run in `out` (same settings and data).
+        init: initial weights, a `depth_net.pt` of the same architecture (fine-tuning); None = from
+            scratch. Not read on resume (the checkpoint has the weights).
+        resume: continue the run in `out` (same settings, data and init).
         progress: progress bar.
         stop_after_steps: stop after this many steps in this call (see `fit`); nothing is exported
             until the last epoch has finished.
     Raises:
-        InputError: a folder that is not a finished dataset, no training view, a bad setting, or a
-            run folder that holds another run.
+        InputError: a folder that is not a finished dataset, no training view, a bad setting, initial
+            weights that are missing or of another architecture, or a run folder that holds another run.
     """
     train_sets, train_cases, val_sets, val_cases = split_train_val(data, val)
     size = task_config.net.size
@@ -168,14 +171,22 @@ def train_depth(
     val_views = DepthViews(val_sets, size, task_config.init_views, val_cases) if val_sets else None
     if not len(train_views):
         raise InputError("The training datasets hold no frame.")
+    init_path = None if init is None else Path(init).resolve()
     config = {"task": "depth", "train": asdict(train_config), "depth": task_config.to_dict(),
+              "init": None if init_path is None else str(init_path),
               "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
               "views": {"train": len(train_views), "val": len(val_views) if val_views else 0}}
     torch.manual_seed(train_config.seed)
     net = DepthNet(task_config.net)
+    if init_path is not None and not resume:
+        start = load_depth_net(init_path)
+        if start.config != net.config:
+            raise InputError(f"{init_path}: that depth network's architecture ({asdict(start.config)}) is not "
+                             f"the one being trained ({asdict(net.config)}); pass the matching --size.")
+        net.load_state_dict(start.state_dict())
     history = fit(net, DepthTask(task_config), train_views, val_views, train_config, out, config,
                   resume=resume, progress=progress, stop_after_steps=stop_after_steps, desc="train depth",
-                  datasets=dataset_jsons(train_sets, val_sets))
+                  weights=[] if init_path is None else [init_path], datasets=dataset_jsons(train_sets, val_sets))
     if len(history.epochs) < train_config.epochs:
         return {}
     meta = best_export_meta(net, out, history, train_config, config, "bronchopt-depth-net-meta/1")
@@ -198,6 +209,9 @@ def add_train_depth_parser(subparsers) -> argparse.ArgumentParser:
                                           "checkpoint.pt (resumable), config.json, loss.png and depth_net.pt.")
     add_data_arguments(p)
     add_loop_arguments(p, TrainConfig(epochs=DEFAULT_EPOCHS), "views")
+    p.add_argument("--init", type=Path, metavar="FILE",
+                   help="initial weights: a depth_net.pt of the same architecture, to fine-tune (default: "
+                        "from scratch)")
     p.add_argument("--size", type=int, default=DepthNetConfig().size,
                    help=f"side the network works at, a multiple of 32 (default {DepthNetConfig().size})")
     p.set_defaults(func=run_train_depth)
@@ -211,7 +225,7 @@ def run_train_depth(args: argparse.Namespace) -> None:
         raise InputError(f"Bad --size: {e}.") from None
     train_config = loop_config(args)
     meta = train_depth(args.data, args.out, val=args.val, train_config=train_config,
-                       task_config=DepthTaskConfig(net=net), resume=args.resume)
+                       task_config=DepthTaskConfig(net=net), init=args.init, resume=args.resume)
     if distributed()[0] != 0:  # rank 0 reports
         return
     best = meta["best"]

@@ -12,7 +12,7 @@ import torch
 
 from bronchopt.errors import InputError
 from bronchopt.eval.metrics import depth_similarity, scale_invariant_log
-from bronchopt.models.depth_net import DepthNet, DepthNetConfig, load_depth_estimator
+from bronchopt.models.depth_net import DepthNet, DepthNetConfig, load_depth_estimator, load_depth_net
 from bronchopt.train.cli import add_train_parser
 from bronchopt.images import resize_depth
 from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
@@ -107,6 +107,34 @@ def test_end_to_end_run_and_export(tiny_depth_data, tmp_path):
     est = load_depth_estimator(out / "depth_net.pt")
     d = est(torch.rand(2, 3, 64, 64))
     assert d.shape == (2, 64, 64) and (d > 0).all()
+
+
+def test_fine_tuning_starts_from_the_given_weights(tiny_depth_data, tmp_path):
+    first = tmp_path / "first"
+    cfg = TrainConfig(epochs=1, batch_size=8, seed=3, amp=False, warmup_steps=2)
+    train_depth([tiny_depth_data], first, val=[tiny_depth_data], train_config=cfg,
+                task_config=DepthTaskConfig(net=SMALL), progress=False)
+    start = load_depth_net(first / "depth_net.pt").state_dict()
+    # a learning rate of ~0 keeps the weights where they started: the init's, not a fresh draw (seed 4)
+    still = TrainConfig(epochs=1, batch_size=8, seed=4, amp=False, warmup_steps=2, lr=1e-12)
+    tuned = tmp_path / "tuned"
+    train_depth([tiny_depth_data], tuned, val=[tiny_depth_data], train_config=still,
+                task_config=DepthTaskConfig(net=SMALL), init=first / "depth_net.pt", progress=False)
+    fresh = tmp_path / "fresh"
+    train_depth([tiny_depth_data], fresh, val=[tiny_depth_data], train_config=still,
+                task_config=DepthTaskConfig(net=SMALL), progress=False)
+    after, scratch = load_depth_net(tuned / "depth_net.pt").state_dict(), load_depth_net(fresh / "depth_net.pt").state_dict()
+    conv = next(k for k, v in start.items() if v.ndim == 4)
+    assert torch.allclose(after[conv], start[conv], atol=2e-3)  # float16 export
+    assert not torch.allclose(scratch[conv], start[conv], atol=2e-3)
+    assert json.loads((tuned / "config.json").read_text())["init"] == str((first / "depth_net.pt").resolve())
+    other = DepthTaskConfig(net=DepthNetConfig(size=32, channels=(8, 16, 32), head_channels=4))
+    with pytest.raises(InputError, match="architecture"):
+        train_depth([tiny_depth_data], tmp_path / "bad", train_config=still, task_config=other,
+                    init=first / "depth_net.pt", progress=False)
+    with pytest.raises(InputError, match="no such|missing|not"):
+        train_depth([tiny_depth_data], tmp_path / "bad2", train_config=still, task_config=DepthTaskConfig(net=SMALL),
+                    init=tmp_path / "none.pt", progress=False)
 
 
 def test_bad_data_folders(tmp_path, tiny_depth_data):
