@@ -75,6 +75,18 @@ def data_summary(datasets: Sequence[BenchmarkDataset], cases: Sequence[Sequence[
             for ds, keep in zip(datasets, cases)]
 
 
+def views_run_config(task: str, train: dict, settings: dict, init: Path | None,
+                     train_sets: Sequence[BenchmarkDataset], train_cases: Sequence[Sequence[str] | None],
+                     val_sets: Sequence[BenchmarkDataset], val_cases: Sequence[Sequence[str] | None],
+                     views: tuple[int, int]) -> dict:
+    """config.json's content for a run on dataset views (the depth and encoder tasks): the task, the
+    loop's settings `train`, the task's `settings` (under the task's name), the initial weights, the
+    data used and the (train, val) view counts."""
+    return {"task": task, "train": train, task: settings, "init": None if init is None else str(init),
+            "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
+            "views": {"train": views[0], "val": views[1]}}
+
+
 def dataset_jsons(*groups: Sequence[BenchmarkDataset]) -> list[Path]:
     """The `dataset.json` of every dataset in `groups` (training, validation), for the run's provenance."""
     return [Path(ds.root) / "dataset.json" for group in groups for ds in group]

@@ -42,7 +42,7 @@ from bronchopt.errors import InputError
 from bronchopt.losses.depth import gradient_matching_loss, si_log_loss
 from bronchopt.models.depth_net import DepthNet, DepthNetConfig, load_depth_net, save_depth_net
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
+from bronchopt.train.data import DepthViews, dataset_jsons, split_train_val, views_run_config
 from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 
 __all__ = [
@@ -172,10 +172,8 @@ def train_depth(
     if not len(train_views):
         raise InputError("The training datasets hold no frame.")
     init_path = None if init is None else Path(init).resolve()
-    config = {"task": "depth", "train": asdict(train_config), "depth": task_config.to_dict(),
-              "init": None if init_path is None else str(init_path),
-              "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
-              "views": {"train": len(train_views), "val": len(val_views) if val_views else 0}}
+    config = views_run_config("depth", asdict(train_config), task_config.to_dict(), init_path, train_sets,
+                              train_cases, val_sets, val_cases, (len(train_views), len(val_views) if val_views else 0))
     torch.manual_seed(train_config.seed)
     net = DepthNet(task_config.net)
     if init_path is not None and not resume:

@@ -71,7 +71,7 @@ from bronchopt.images import depth_to_input, rgb_to_input
 from bronchopt.models.encoder import ENCODER_PRESETS, BronchoEncoder, EncoderConfig, load_dinov3, load_encoder, save_encoder
 from bronchopt.train import augment
 from bronchopt.train.cli import add_data_arguments, add_loop_arguments, loop_config
-from bronchopt.train.data import DepthViews, data_summary, dataset_jsons, split_train_val
+from bronchopt.train.data import DepthViews, dataset_jsons, split_train_val, views_run_config
 from bronchopt.train.loop import StepOutput, Task, TrainConfig, best_export_meta, distributed, fit, on_main
 
 __all__ = [
@@ -364,10 +364,8 @@ def train_encoder(
     if not len(train_views):
         raise InputError("The training datasets hold no frame.")
     init_path = None if init is None else Path(init).resolve()
-    config = {"task": "encoder", "train": asdict(train_config), "encoder": task_config.to_dict(),
-              "init": None if init_path is None else str(init_path),
-              "data": data_summary(train_sets, train_cases), "val": data_summary(val_sets, val_cases),
-              "views": {"train": len(train_views), "val": len(val_views) if val_views else 0}}
+    config = views_run_config("encoder", asdict(train_config), task_config.to_dict(), init_path, train_sets,
+                              train_cases, val_sets, val_cases, (len(train_views), len(val_views) if val_views else 0))
     torch.manual_seed(train_config.seed)
     model = ContrastiveEncoder(task_config.encoder, task_config.proj_dim)
     if init_path is not None and not resume:
