@@ -1,6 +1,7 @@
 """The verifier's evidence gate on procedural phantoms (issue 9 follow-up).
 
     .venv/bin/python benchmarks/bench_gate.py DATASET [DATASET ...] [--pairs N] [--table-only]
+        [--depth-net depth_net.pt --tag _NAME]   (another depth network; its rows files get the tag)
     .venv/bin/python benchmarks/bench_gate.py --summarise RESULTS [RESULTS ...]   (the final measurement)
 
 Runs `diffrend-best` (ungated, min_gain 0) on the first `--pairs` pairs of each phantom benchmark
@@ -25,6 +26,7 @@ import torch
 from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import spread_evenly
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm, worse_than_initial
+from bronchopt.models.depth_net import load_depth_estimator
 from bronchopt.register.base import Frame
 from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
 from bronchopt.register.verify import Verifier, VerifierConfig
@@ -36,13 +38,15 @@ REPO = Path(__file__).resolve().parents[1]
 LEVELS = ("easy", "medium", "hard")
 
 
-def rows_for(ds_dir: Path, n: int) -> list[tuple]:
-    """Per pair (level, s0, s_best, worse, precise) of diffrend-best with the gate off."""
+def rows_for(ds_dir: Path, n: int, depth_net: Path | None = None) -> list[tuple]:
+    """Per pair (level, s0, s_best, worse, precise) of diffrend-best with the gate off (with the depth
+    network `depth_net`, default the shipped one)."""
     ds = load_dataset(ds_dir)
     pairs = []
     for level in LEVELS:
         pairs += spread_evenly([p for p in ds.pairs() if p.level == level], n // 3)
-    method = DiffRendMethod(**VARIANTS["diffrend-best"], verifier=VerifierConfig(max_score=np.inf))  # ungated
+    method = DiffRendMethod(**VARIANTS["diffrend-best"], estimator=load_depth_estimator(depth_net),
+                            verifier=VerifierConfig(max_score=np.inf))  # ungated
     seen: list = []
     decide = Verifier.decide
 
@@ -82,7 +86,7 @@ def table(names: list[str]) -> list[str]:
     """The gate sweep: per gate and dataset, worse % (all pairs; worst level), precise %, kept %."""
     data = {name: _load(REPO / f"benchmarks/results/gate_rows_{name}.tsv") for name in names}
     gates = [("none", lambda s0, sb: np.zeros(len(sb), bool))]
-    gates += [(f"s_best > {t:g}", lambda s0, sb, t=t: sb > t) for t in (0.002, 0.003, 0.004, 0.005, 0.0075, 0.01, 0.02)]
+    gates += [(f"s_best > {t:g}", lambda s0, sb, t=t: sb > t) for t in (0.001, 0.0015, 0.002, 0.003, 0.004, 0.005, 0.0075, 0.01, 0.02)]
     gates += [(f"gain/s0 < {r:g}", lambda s0, sb, r=r: (s0 - sb) / s0 < r) for r in (0.8, 0.9, 0.95, 0.97)]
     gates += [("s_best > 0.005 or gain/s0 < 0.9", lambda s0, sb: (sb > 0.005) | ((s0 - sb) / s0 < 0.9))]
     lines = ["| gate (keep T_init if) | " + " | ".join(f"{n}: worse % (worst level) / precise % / kept %"
@@ -116,6 +120,8 @@ def main() -> None:
     p.add_argument("datasets", type=Path, nargs="+")
     p.add_argument("--pairs", type=int, default=120)
     p.add_argument("--table-only", action="store_true", help="only the sweep, from existing rows files")
+    p.add_argument("--depth-net", type=Path, help="a depth_net.pt to run with (default: the shipped one)")
+    p.add_argument("--tag", default="", help="suffix of the rows files (gate_rows_<dataset><tag>.tsv)")
     p.add_argument("--summarise", action="store_true", help="the arguments are `evaluate` results folders: "
                    "print their per-level matrix (the final measurement) to benchmarks/results/gate.txt")
     args = p.parse_args()
@@ -129,14 +135,14 @@ def main() -> None:
     torch.set_num_threads(1)
     out = REPO / "benchmarks/results"
     for ds in [] if args.table_only else args.datasets:
-        rows = rows_for(ds, args.pairs)
-        with open(out / f"gate_rows_{ds.name}.tsv", "w") as f:
+        rows = rows_for(ds, args.pairs, args.depth_net)
+        with open(out / f"gate_rows_{ds.name}{args.tag}.tsv", "w") as f:
             f.write("level\ts0\ts_best\tworse\tprecise\n")
             for row in rows:
                 f.write("\t".join(str(x) for x in row) + "\n")
         print(ds.name, "done", flush=True)
     lines = machine_lines() + ["diffrend-best with the gate off; each gate is simulated on the logged scores", ""]
-    lines += table([d.name for d in args.datasets])
+    lines += table([d.name + args.tag for d in args.datasets])
     print("\n".join(lines))
     with open(out / "gate.txt", "a") as f:
         f.write("\n".join(lines) + "\n\n")
