@@ -64,6 +64,18 @@ VARIANTS: dict[str, tuple] = {
     "diffrend-best": ("diffrend-best", {}),
     "rotation-gain-1": (DEFAULT_METHOD, {"rotation_gain": 1.0}),
     "rotation-gain-0": (DEFAULT_METHOD, {"rotation_gain": 0.0}),
+    # session 3: the per-frame observability gate (TrackingConfig.rotation_gate / axial_gate), the
+    # rotation gates with rotation_gain 1 (the gate alone decides whether a rotation is kept)
+    "rot-gate-0": (DEFAULT_METHOD, {"rotation_gate": 0.0, "rotation_gain": 1.0}),
+    "rot-gate-0.5": (DEFAULT_METHOD, {"rotation_gate": 0.5, "rotation_gain": 1.0}),
+    "rot-gate-1": (DEFAULT_METHOD, {"rotation_gate": 1.0, "rotation_gain": 1.0}),
+    "rot-gate-inf": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0}),
+    "ax-gate-0": (DEFAULT_METHOD, {"axial_gate": 0.0}),
+    "ax-gate-0.1": (DEFAULT_METHOD, {"axial_gate": 0.1}),
+    "rot-gate-inf-ax-gate-0": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
+                                                "axial_gate": 0.0}),
+    "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), {"rotation_gate": float("inf"),
+                                                                  "rotation_gain": 1.0}),
 }
 
 

@@ -176,6 +176,16 @@ class DiffRendMethod:
         self.verifier = verifier
         self.needs_true_depth = depth == "oracle"
         self._parts: dict[str, CaseParts] = {}
+        self._last: tuple[Verifier, Evidence, Camera] | None = None
+
+    def judge(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The verifier's scores for the last registered frame: `poses (B, 4, 4) -> (B,)`, lower is
+        better (`Verifier.score` on that frame's evidence); None before the first frame and after a
+        frame with no evidence. The track loop's per-axis gate asks it (`register/tracking.py`)."""
+        if self._last is None:
+            return None
+        verifier, evidence, camera = self._last
+        return lambda poses: verifier.score(poses, evidence, camera)
 
     def describe(self) -> dict:
         """Provenance: the resolved settings and the weight files used."""
@@ -199,7 +209,8 @@ class DiffRendMethod:
         timer = Timer(setup_s=setup_s)
         with timer("depth_s"):
             evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
-        if not parts.verifier.has_evidence(evidence):
+        self._last = (parts.verifier, evidence, camera) if parts.verifier.has_evidence(evidence) else None
+        if self._last is None:
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
         with timer("refine_s"):

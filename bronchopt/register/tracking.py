@@ -112,6 +112,18 @@ class TrackingConfig:
     cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
     lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
     15 fps or less are registered on every frame."""
+    rotation_gate: float | None = None
+    """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
+    correction of the prior is kept only if undoing it (the result's camera centre with the prior's
+    rotation) raises the verifier's score by at least this share of the result's own score (the
+    frame's residual: the noise floor of the score on that frame); otherwise the prior's rotation is
+    kept. `inf`: never (the prior's rotation, i.e. the tracker's since the last anchor). None: off.
+    Needs a method that offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every
+    correction."""
+    axial_gate: float | None = None
+    """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
+    prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
+    by at least this share of the result's score. Anchored frames follow `anchor_axial_gain`. None: off."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -131,6 +143,10 @@ class TrackingConfig:
             raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
         if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
             raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
+        for name in ("rotation_gate", "axial_gate"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise ValueError(f"{name} must be >= 0 (inf: never) or None, got {v}")
 
 
 def prior_pose(T_prev: np.ndarray, E_prev: np.ndarray, E_cur: np.ndarray) -> np.ndarray:
@@ -210,6 +226,46 @@ def damp_rotation(T_reg: np.ndarray, T_prior: np.ndarray, gain: float) -> np.nda
     return T
 
 
+def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.ndarray], np.ndarray],
+                    axis: np.ndarray | None, rotation_gate: float | None,
+                    axial_gate: float | None) -> tuple[np.ndarray, bool, bool]:
+    """The per-axis observability gate: T_reg (4, 4) with each part of its correction of T_prior kept
+    only where the frame's evidence observes it.
+
+    `judge(poses (B, 4, 4)) -> (B,)` is the verifier's score of the frame (lower is better). The
+    rotation correction is kept if T_reg scores at least `rotation_gate * s` below T_reg with
+    T_prior's rotation, `s` the score of T_reg itself (the frame's residual, the scale of the score's
+    noise); else T_prior's rotation is taken. Then the step along the unit `axis (3,)` is kept if the
+    pose so far scores at least `axial_gate * s` below the same pose with T_prior's position along the
+    axis; else that part is undone (`damp_axial` with gain 0). A gate that is None (or an axis that is
+    None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored.
+    Returns the gated pose and whether the rotation and the axial step were kept."""
+    T_reg, T_prior = np.asarray(T_reg, dtype=np.float64), np.asarray(T_prior, dtype=np.float64)
+    rot_kept = T_reg.copy()
+    rot_kept[:3, :3] = T_prior[:3, :3]
+    if axis is None:
+        axial_gate = None
+    C = [T_reg, rot_kept]
+    if axial_gate is not None:
+        C += [damp_axial(T, T_prior, axis, 0.0) for T in (T_reg, rot_kept)]
+    finite = [g for g in (rotation_gate, axial_gate) if g is not None and math.isfinite(g)]
+    s = np.asarray(judge(np.stack(C)), dtype=np.float64) if finite else np.full(len(C), np.nan)
+    noise = float(s[0])
+
+    def observed(gate: float | None, s_with: float, s_without: float) -> bool:
+        if gate is None:
+            return True
+        if not (math.isfinite(gate) and math.isfinite(noise) and math.isfinite(s_with)):
+            return False
+        return s_without - s_with >= gate * max(noise, 0.0)
+
+    keep_rot = observed(rotation_gate, s[0], s[1])
+    i = 0 if keep_rot else 1
+    keep_ax = observed(axial_gate, s[i], s[i + 2]) if axial_gate is not None else True
+    pose = C[i] if keep_ax else C[i + 2]
+    return pose.copy(), keep_rot, keep_ax
+
+
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
@@ -250,7 +306,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
     records: list[TrackRecord] = []
     rejected_run = 0
-    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 else None
+    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None else None
     last_registered = -math.inf
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
@@ -276,6 +332,15 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
                               method_name)
         t2 = time.perf_counter()
+        judge = getattr(method, "judge", None)
+        judge = judge() if callable(judge) else None
+        gated = config.rotation_gate is not None or (config.axial_gate is not None and not anchored)
+        if gated and judge is not None and not np.array_equal(result.pose, prior):
+            axis = axes.tangent(prior[:3, 3]) if config.axial_gate is not None and not anchored else None
+            pose, _, _ = gate_correction(result.pose, prior, judge, axis, config.rotation_gate,
+                                         config.axial_gate if axis is not None else None)
+            result = replace(result, pose=pose)
+        t3 = time.perf_counter()
         if config.rotation_gain < 1.0:
             result = replace(result, pose=damp_rotation(result.pose, prior, config.rotation_gain))
         dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
@@ -295,7 +360,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         accepted = not reason
         if accepted:
             pose = result.pose
-            if anchored and axes is not None:
+            if anchored and axes is not None and config.anchor_axial_gain < 1.0:
                 pose = damp_axial(pose, prior, axes.tangent(prior[:3, 3]), config.anchor_axial_gain)
             if config.smoothing == "blend" and not anchored:
                 pose = blend_toward(pose, prior, config.smoothing_gain)
@@ -305,7 +370,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             rejected_run += 1
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
-        timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
+        timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1, "gate_s": t3 - t2}
         records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
                                    confidence=conf, accepted=accepted, anchored=anchored, reason=reason,
                                    ms=1000.0 * (time.perf_counter() - t0), timings=timings))
