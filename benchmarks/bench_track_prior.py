@@ -74,6 +74,13 @@ VARIANTS: dict[str, tuple] = {
     "ax-gate-0.1": (DEFAULT_METHOD, {"axial_gate": 0.1}),
     "rot-gate-inf-ax-gate-0": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
                                                 "axial_gate": 0.0}),
+    "rot-gate-inf-ax-gate-0.1": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
+                                                  "axial_gate": 0.1}),
+    "rot-gate-inf-ax-gate-0.25": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
+                                                   "axial_gate": 0.25}),
+    "rot-mean-inf": (DEFAULT_METHOD, {"rotation_mean": 10 ** 9}),
+    "rot-mean-50": (DEFAULT_METHOD, {"rotation_mean": 50}),
+    "rot-mean-20": (DEFAULT_METHOD, {"rotation_mean": 20}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), {"rotation_gate": float("inf"),
                                                                   "rotation_gain": 1.0}),
 }

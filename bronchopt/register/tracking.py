@@ -112,6 +112,14 @@ class TrackingConfig:
     cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
     lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
     15 fps or less are registered on every frame."""
+    rotation_mean: int | None = None
+    """the rotation as a running mean of the frames' rotation measurements instead of `rotation_gain`:
+    the n-th registered frame since the last anchor whose result moved the pose keeps `1 / min(n,
+    rotation_mean)` of its rotation correction (the anchor's whole: n = 1), so that the rotation is
+    the mean of the n results' rotations, and beyond `rotation_mean` frames an exponential mean over
+    about that many (which follows slow drift). The tracker's rotation error is mostly fixed (the
+    CT-to-patient registration) plus slow drift, and one frame's rotation is noisier than that error
+    while the mean of many is not (BENCHMARKS.md "Tracking, session 3"). None: off."""
     rotation_gate: float | None = None
     """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
     correction of the prior is kept only if undoing it (the result's camera centre with the prior's
@@ -143,6 +151,8 @@ class TrackingConfig:
             raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
         if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
             raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
+        if self.rotation_mean is not None and self.rotation_mean < 1:
+            raise ValueError(f"rotation_mean must be >= 1 or None, got {self.rotation_mean}")
         for name in ("rotation_gate", "axial_gate"):
             v = getattr(self, name)
             if v is not None and not v >= 0:
@@ -306,6 +316,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
     records: list[TrackRecord] = []
     rejected_run = 0
+    measured = 0  # rotation measurements since the last anchor (`rotation_mean`)
     axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None else None
     last_registered = -math.inf
     for k in range(len(times)):
@@ -341,7 +352,13 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
                                          config.axial_gate if axis is not None else None)
             result = replace(result, pose=pose)
         t3 = time.perf_counter()
-        if config.rotation_gain < 1.0:
+        if anchored:
+            measured = 0
+        counted = config.rotation_mean is not None and not np.array_equal(result.pose, prior)
+        if counted:
+            measured += 1
+            result = replace(result, pose=damp_rotation(result.pose, prior, 1.0 / min(measured, config.rotation_mean)))
+        elif config.rotation_mean is None and config.rotation_gain < 1.0:
             result = replace(result, pose=damp_rotation(result.pose, prior, config.rotation_gain))
         dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
         lim_t, lim_r = ((config.max_anchor_mm, config.max_anchor_rad) if anchored
@@ -368,6 +385,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         else:
             pose = prior
             rejected_run += 1
+            measured -= counted  # a rejected result is no measurement
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
         timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1, "gate_s": t3 - t2}

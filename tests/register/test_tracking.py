@@ -8,6 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bronchopt.errors import InputError
+from bronchopt.eval.metrics import rotation_error_rad
 from bronchopt.geometry.se3 import look_along
 from bronchopt.register.base import RegistrationResult
 from bronchopt.register.tracking import TrackingConfig, blend_toward, prior_pose, track_frames
@@ -206,3 +207,98 @@ def test_cli_leaves_the_tracking_defaults_to_the_config():
 
     args = build_parser().parse_args(["track", "SEQ", "--out", "OUT"])
     assert args.min_confidence is None and args.reanchor_after is None and args.smoothing is None
+
+
+def _translation_judge(target):
+    """A hand-built verifier that observes only the camera centre: score = 1e-3 + |c - target|^2 / 100."""
+    return lambda P: 1e-3 + np.square(np.asarray(P)[:, :3, 3] - target).sum(-1) / 100.0
+
+
+def test_the_gate_keeps_the_priors_rotation_when_the_evidence_does_not_observe_it():
+    from bronchopt.register.tracking import gate_correction
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0.05, 0], [1.0, 0.0, 0.0])
+    judge = _translation_judge(reg[:3, 3])  # the rotation changes no score: unobserved
+    T, keep_rot, keep_ax = gate_correction(reg, prior, judge, None, 0.5, None)
+    assert not keep_rot and keep_ax
+    assert np.allclose(T[:3, :3], prior[:3, :3]) and np.allclose(T[:3, 3], reg[:3, 3])
+
+    def observing(P):  # the same, plus the rotation away from the result's: observed
+        P = np.asarray(P)
+        return judge(P) + np.array([rotation_error_rad(p, reg) for p in P])
+    T, keep_rot, _ = gate_correction(reg, prior, observing, None, 0.5, None)
+    assert keep_rot and np.allclose(T, reg)
+    # None keeps, inf never keeps, whatever the evidence
+    assert gate_correction(reg, prior, judge, None, None, None)[1]
+    assert not gate_correction(reg, prior, observing, None, float("inf"), None)[1]
+
+
+def test_the_gate_undoes_an_unobserved_axial_step():
+    from bronchopt.register.tracking import gate_correction
+
+    axis = np.array([0.0, 0.0, 1.0])
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0], [1.0, 0.0, 2.0])
+
+    def flat_along_axis(P):  # observes x and y only: a tube along z
+        c = np.asarray(P)[:, :3, 3]
+        return 1e-3 + np.square(c[:, :2] - reg[:2, 3]).sum(-1) / 100.0
+    T, _, keep_ax = gate_correction(reg, prior, flat_along_axis, axis, None, 0.1)
+    assert not keep_ax and np.allclose(T[:3, 3], [1.0, 0.0, 0.0])
+    T, _, keep_ax = gate_correction(reg, prior, _translation_judge(reg[:3, 3]), axis, None, 0.1)
+    assert keep_ax and np.allclose(T, reg)
+
+
+class _TurnWithJudge(_Shift):
+    """Moves the prior 0.3 mm along x and turns it 0.05 rad; its verifier sees only the centre."""
+
+    def register(self, frame, case, T_init, camera):
+        r = super().register(frame, case, T_init, camera)
+        r.pose[:3, :3] = r.pose[:3, :3] @ Rotation.from_rotvec([0, 0.05, 0]).as_matrix()
+        self._target = r.pose[:3, 3].copy()
+        return r
+
+    def judge(self):
+        return _translation_judge(self._target)
+
+
+def test_the_loop_with_the_rotation_gate_keeps_the_trackers_rotation(small_case, camera):
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, rotation_gain=1.0)
+    E, off = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4, config=TrackingConfig(**cfg))
+    assert rotation_error_rad(off[-1].pose, E[-1]) > 0.1  # without the gate the turns accumulate
+    E, recs = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4,
+                   config=TrackingConfig(rotation_gate=0.5, **cfg))
+    assert all(r.accepted for r in recs)
+    assert all(rotation_error_rad(r.pose, e) < 1e-9 for r, e in zip(recs, E))  # the tracker's rotation
+    assert np.allclose(recs[-1].pose[0, 3] - E[-1][0, 3], 0.3 * 4)  # the translation corrections stay
+
+
+class _NoisyTurn(_Shift):
+    """Returns the tracker's rotation turned by `angles[k]` about world y (a noisy measurement of a
+    fixed offset), the centre moved 0.1 mm along x."""
+
+    def __init__(self, E, angles):
+        super().__init__(shift=0.1)
+        self.E, self.angles = E, angles
+
+    def register(self, frame, case, T_init, camera):
+        r = super().register(frame, case, T_init, camera)
+        turn = Rotation.from_rotvec([0, self.angles[frame.frame_id], 0]).as_matrix()
+        r.pose[:3, :3] = turn @ self.E[frame.frame_id][:3, :3]
+        return r
+
+
+def test_rotation_mean_averages_the_measured_rotations(small_case, camera):
+    n, offset = 4, 0.05
+    angles = offset + 0.04 * np.array([1, -1, 1, -1])  # the mean of the four is the offset
+    E = _line(small_case, n)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0)
+    _, recs = _run(small_case, camera, _NoisyTurn(E, angles), n=n, config=TrackingConfig(rotation_mean=100, **cfg))
+    for k in range(n):  # each pose's rotation is the mean of the measurements so far
+        mean = Rotation.from_rotvec([0, angles[:k + 1].mean(), 0]).as_matrix() @ E[k][:3, :3]
+        assert rotation_error_rad(recs[k].pose, np.block([[mean, E[k][:3, 3:]], [0, 0, 0, 1]])) < 1e-6
+    _, gain = _run(small_case, camera, _NoisyTurn(E, angles), n=n, config=TrackingConfig(**cfg))
+    true = np.block([[Rotation.from_rotvec([0, offset, 0]).as_matrix() @ E[-1][:3, :3], E[-1][:3, 3:]], [0, 0, 0, 1]])
+    assert rotation_error_rad(recs[-1].pose, true) < 1e-6 < 0.01 < rotation_error_rad(gain[-1].pose, true)
+    # a memory of 1 keeps each frame's own measurement
+    _, last = _run(small_case, camera, _NoisyTurn(E, angles), n=n, config=TrackingConfig(rotation_mean=1, **cfg))
+    assert abs(rotation_error_rad(last[-1].pose, E[-1]) - abs(angles[-1])) < 1e-6
