@@ -1,4 +1,4 @@
-"""Tracking, session 2 (issue 10): what each part of the track loop buys, on phantom sequences only.
+"""Tracking, sessions 2 and 3 (issue 10): what each part of the track loop buys, on phantom sequences only.
 
     .venv/bin/python benchmarks/bench_track_prior.py --work out/track_prior [--variants NAME ...]
         [--sequences ph100:1:15 ph100:7:15 phantom0:0:10 ph100:5:30 phantom0:5:30:3] [--cases-root out]
@@ -43,46 +43,57 @@ def _refiner(**overrides):
     return factory
 
 
+SESSION2 = {"rotation_mean": None, "axial_gate": None}
+"""The session-2 defaults of the session-3 settings: every variant measured before session 3 changed
+the defaults keeps them, so that its row reproduces."""
+
+
+def _s2(**overrides) -> dict:
+    return {**SESSION2, **overrides}
+
+
 # name -> (method name or factory, TrackingConfig overrides of the defaults)
 VARIANTS: dict[str, tuple] = {
     "default": (DEFAULT_METHOD, {}),
-    "session1": (DEFAULT_METHOD, {"min_confidence": 0.1, "anchor_axial_gain": 1.0, "lumen_margin_mm": None,
-                                  "register_hz": None, "rotation_gain": 1.0}),
-    "every-frame": (DEFAULT_METHOD, {"register_hz": None}),
-    "no-lumen": (DEFAULT_METHOD, {"lumen_margin_mm": None}),
-    "no-anchor-axial": (DEFAULT_METHOD, {"anchor_axial_gain": 1.0}),
-    "min-confidence-0.1": (DEFAULT_METHOD, {"min_confidence": 0.1}),
-    "no-smoothing": (DEFAULT_METHOD, {"smoothing": "none"}),
-    "register-10hz": (DEFAULT_METHOD, {"register_hz": 10.0}),
-    "steps-2-3": (_refiner(steps=(2, 3)), {}),
-    "steps-3-2": (_refiner(steps=(3, 2)), {}),
-    "steps-2-2": (_refiner(steps=(2, 2)), {}),
-    "sizes-24-48": (_refiner(sizes=(24, 48)), {}),
-    "steps-1-2": (_refiner(steps=(1, 2)), {}),
-    "fine-only-2": (_refiner(sizes=(64,), steps=(2,)), {}),
-    "fine-only-3": (_refiner(sizes=(64,), steps=(3,)), {}),
-    "diffrend-best": ("diffrend-best", {}),
-    "rotation-gain-1": (DEFAULT_METHOD, {"rotation_gain": 1.0}),
-    "rotation-gain-0": (DEFAULT_METHOD, {"rotation_gain": 0.0}),
-    # session 3: the per-frame observability gate (TrackingConfig.rotation_gate / axial_gate), the
-    # rotation gates with rotation_gain 1 (the gate alone decides whether a rotation is kept)
-    "rot-gate-0": (DEFAULT_METHOD, {"rotation_gate": 0.0, "rotation_gain": 1.0}),
-    "rot-gate-0.5": (DEFAULT_METHOD, {"rotation_gate": 0.5, "rotation_gain": 1.0}),
-    "rot-gate-1": (DEFAULT_METHOD, {"rotation_gate": 1.0, "rotation_gain": 1.0}),
-    "rot-gate-inf": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0}),
-    "ax-gate-0": (DEFAULT_METHOD, {"axial_gate": 0.0}),
-    "ax-gate-0.1": (DEFAULT_METHOD, {"axial_gate": 0.1}),
-    "rot-gate-inf-ax-gate-0": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
-                                                "axial_gate": 0.0}),
-    "rot-gate-inf-ax-gate-0.1": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
-                                                  "axial_gate": 0.1}),
-    "rot-gate-inf-ax-gate-0.25": (DEFAULT_METHOD, {"rotation_gate": float("inf"), "rotation_gain": 1.0,
-                                                   "axial_gate": 0.25}),
-    "rot-mean-inf": (DEFAULT_METHOD, {"rotation_mean": 10 ** 9}),
-    "rot-mean-50": (DEFAULT_METHOD, {"rotation_mean": 50}),
-    "rot-mean-20": (DEFAULT_METHOD, {"rotation_mean": 20}),
-    "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), {"rotation_gate": float("inf"),
-                                                                  "rotation_gain": 1.0}),
+    "session2": (DEFAULT_METHOD, _s2()),
+    "session1": (DEFAULT_METHOD, _s2(min_confidence=0.1, anchor_axial_gain=1.0, lumen_margin_mm=None,
+                                     register_hz=None, rotation_gain=1.0)),
+    "every-frame": (DEFAULT_METHOD, _s2(register_hz=None)),
+    "no-lumen": (DEFAULT_METHOD, _s2(lumen_margin_mm=None)),
+    "no-anchor-axial": (DEFAULT_METHOD, _s2(anchor_axial_gain=1.0)),
+    "min-confidence-0.1": (DEFAULT_METHOD, _s2(min_confidence=0.1)),
+    "no-smoothing": (DEFAULT_METHOD, _s2(smoothing="none")),
+    "register-10hz": (DEFAULT_METHOD, _s2(register_hz=10.0)),
+    "steps-2-3": (_refiner(steps=(2, 3)), _s2()),
+    "steps-3-2": (_refiner(steps=(3, 2)), _s2()),
+    "steps-2-2": (_refiner(steps=(2, 2)), _s2()),
+    "sizes-24-48": (_refiner(sizes=(24, 48)), _s2()),
+    "steps-1-2": (_refiner(steps=(1, 2)), _s2()),
+    "fine-only-2": (_refiner(sizes=(64,), steps=(2,)), _s2()),
+    "fine-only-3": (_refiner(sizes=(64,), steps=(3,)), _s2()),
+    "diffrend-best": ("diffrend-best", _s2()),
+    "rotation-gain-1": (DEFAULT_METHOD, _s2(rotation_gain=1.0)),
+    "rotation-gain-0": (DEFAULT_METHOD, _s2(rotation_gain=0.0)),
+    # session 3: the per-frame observability gate (rotation_gate, axial_gate), the rotation gates with
+    # rotation_gain 1 (the gate alone decides whether a rotation is kept; at inf the rotation is the
+    # prior's whatever the gain); the running mean of the rotation (rotation_mean); a refiner whose
+    # rotation is held at the prior's (a strong rotation prior on every level)
+    "rot-gate-0": (DEFAULT_METHOD, _s2(rotation_gate=0.0, rotation_gain=1.0)),
+    "rot-gate-0.5": (DEFAULT_METHOD, _s2(rotation_gate=0.5, rotation_gain=1.0)),
+    "rot-gate-1": (DEFAULT_METHOD, _s2(rotation_gate=1.0, rotation_gain=1.0)),
+    "rot-gate-inf": (DEFAULT_METHOD, _s2(rotation_gate=float("inf"))),
+    "ax-gate-0": (DEFAULT_METHOD, _s2(axial_gate=0.0)),
+    "ax-gate-0.1": (DEFAULT_METHOD, _s2(axial_gate=0.1)),
+    "rot-gate-inf-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_gate=float("inf"), axial_gate=0.0)),
+    "rot-gate-inf-ax-gate-0.1": (DEFAULT_METHOD, _s2(rotation_gate=float("inf"), axial_gate=0.1)),
+    "rot-gate-inf-ax-gate-0.25": (DEFAULT_METHOD, _s2(rotation_gate=float("inf"), axial_gate=0.25)),
+    "rot-mean-inf": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9)),
+    "rot-mean-50": (DEFAULT_METHOD, _s2(rotation_mean=50)),
+    "rot-mean-20": (DEFAULT_METHOD, _s2(rotation_mean=20)),
+    "rot-mean-inf-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.0)),
+    "rot-mean-inf-ax-gate-0.1": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.1)),
+    "rot-mean-20-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=20, axial_gate=0.0)),  # = session 3's default
+    "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
 }
 
 

@@ -112,7 +112,7 @@ class TrackingConfig:
     cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
     lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
     15 fps or less are registered on every frame."""
-    rotation_mean: int | None = None
+    rotation_mean: int | None = 20
     """the rotation as a running mean of the frames' rotation measurements instead of `rotation_gain`:
     the n-th registered frame since the last anchor whose result moved the pose keeps `1 / min(n,
     rotation_mean)` of its rotation correction (the anchor's whole: n = 1), so that the rotation is
@@ -128,7 +128,7 @@ class TrackingConfig:
     kept. `inf`: never (the prior's rotation, i.e. the tracker's since the last anchor). None: off.
     Needs a method that offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every
     correction."""
-    axial_gate: float | None = None
+    axial_gate: float | None = 0.0
     """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
     prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
     by at least this share of the result's score. Anchored frames follow `anchor_axial_gain`. None: off."""
