@@ -123,7 +123,7 @@ class TrackingConfig:
     rotation_gate: float | None = None
     """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
     correction of the prior is kept only if undoing it (the result's camera centre with the prior's
-    rotation) raises the verifier's score by at least this share of the result's own score (the
+    rotation) raises the verifier's score by more than this share of the result's own score (the
     frame's residual: the noise floor of the score on that frame); otherwise the prior's rotation is
     kept. `inf`: never (the prior's rotation, i.e. the tracker's since the last anchor). None: off.
     Needs a method that offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every
@@ -131,7 +131,7 @@ class TrackingConfig:
     axial_gate: float | None = 0.0
     """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
     prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
-    by at least this share of the result's score. Anchored frames follow `anchor_axial_gain`. None: off."""
+    by more than this share of the result's score. Anchored frames follow `anchor_axial_gain`. None: off."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -243,10 +243,10 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     only where the frame's evidence observes it.
 
     `judge(poses (B, 4, 4)) -> (B,)` is the verifier's score of the frame (lower is better). The
-    rotation correction is kept if T_reg scores at least `rotation_gate * s` below T_reg with
+    rotation correction is kept if T_reg scores more than `rotation_gate * s` below T_reg with
     T_prior's rotation, `s` the score of T_reg itself (the frame's residual, the scale of the score's
     noise); else T_prior's rotation is taken. Then the step along the unit `axis (3,)` is kept if the
-    pose so far scores at least `axial_gate * s` below the same pose with T_prior's position along the
+    pose so far scores more than `axial_gate * s` below the same pose with T_prior's position along the
     axis; else that part is undone (`damp_axial` with gain 0). A gate that is None (or an axis that is
     None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored.
     Returns the gated pose and whether the rotation and the axial step were kept."""
@@ -267,7 +267,7 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
             return True
         if not (math.isfinite(gate) and math.isfinite(noise) and math.isfinite(s_with)):
             return False
-        return s_without - s_with >= gate * max(noise, 0.0)
+        return s_without - s_with > gate * max(noise, 0.0)
 
     keep_rot = observed(rotation_gate, s[0], s[1])
     i = 0 if keep_rot else 1

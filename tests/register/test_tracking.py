@@ -262,7 +262,7 @@ class _TurnWithJudge(_Shift):
 
 
 def test_the_loop_with_the_rotation_gate_keeps_the_trackers_rotation(small_case, camera):
-    cfg = dict(smoothing="none", anchor_axial_gain=1.0, rotation_gain=1.0)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, rotation_gain=1.0, rotation_mean=None)
     E, off = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4, config=TrackingConfig(**cfg))
     assert rotation_error_rad(off[-1].pose, E[-1]) > 0.1  # without the gate the turns accumulate
     E, recs = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4,
@@ -296,9 +296,46 @@ def test_rotation_mean_averages_the_measured_rotations(small_case, camera):
     for k in range(n):  # each pose's rotation is the mean of the measurements so far
         mean = Rotation.from_rotvec([0, angles[:k + 1].mean(), 0]).as_matrix() @ E[k][:3, :3]
         assert rotation_error_rad(recs[k].pose, np.block([[mean, E[k][:3, 3:]], [0, 0, 0, 1]])) < 1e-6
-    _, gain = _run(small_case, camera, _NoisyTurn(E, angles), n=n, config=TrackingConfig(**cfg))
+    _, gain = _run(small_case, camera, _NoisyTurn(E, angles), n=n,
+                   config=TrackingConfig(rotation_mean=None, **cfg))  # rotation_gain 0.5 instead
     true = np.block([[Rotation.from_rotvec([0, offset, 0]).as_matrix() @ E[-1][:3, :3], E[-1][:3, 3:]], [0, 0, 0, 1]])
     assert rotation_error_rad(recs[-1].pose, true) < 1e-6 < 0.01 < rotation_error_rad(gain[-1].pose, true)
     # a memory of 1 keeps each frame's own measurement
     _, last = _run(small_case, camera, _NoisyTurn(E, angles), n=n, config=TrackingConfig(rotation_mean=1, **cfg))
     assert abs(rotation_error_rad(last[-1].pose, E[-1]) - abs(angles[-1])) < 1e-6
+
+
+class _AxialWithJudge(_Shift):
+    """Moves the prior 1 mm along the airway's axis at the prior (`CenterlineAxes`); its verifier sees
+    the centre only across that axis (or wholly, `observes_axis`), with the result's centre the best."""
+
+    def __init__(self, case, observes_axis):
+        from bronchopt.register.tracking import CenterlineAxes
+
+        super().__init__(shift=1.0)
+        self.axes, self.observes_axis = CenterlineAxes(case.tree), observes_axis
+
+    def register(self, frame, case, T_init, camera):
+        self.direction = self.axis = self.axes.tangent(T_init[:3, 3])
+        r = super().register(frame, case, T_init, camera)
+        self._target = r.pose[:3, 3].copy()
+        return r
+
+    def judge(self):
+        def score(P):
+            d = np.asarray(P)[:, :3, 3] - self._target
+            if not self.observes_axis:
+                d = d - (d @ self.axis)[:, None] * self.axis
+            return np.round(1e-3 + np.square(d).sum(-1) / 100.0, 12)  # no rounding noise along the axis
+        return score
+
+
+def test_the_default_loop_undoes_an_axial_step_the_verifier_does_not_see(small_case, camera):
+    cfg = TrackingConfig(smoothing="none", anchor_axial_gain=1.0)  # the default axial gate (0)
+    m = _AxialWithJudge(small_case, observes_axis=False)
+    _, blind = _run(small_case, camera, m, n=3, config=cfg)
+    assert np.allclose(blind[0].pose[:3, 3] - blind[0].prior[:3, 3], m.axes.tangent(blind[0].prior[:3, 3]))
+    assert np.allclose(blind[1].pose[:3, 3], blind[1].prior[:3, 3])  # anchors are not gated, later frames are
+    m = _AxialWithJudge(small_case, observes_axis=True)
+    _, seen = _run(small_case, camera, m, n=3, config=cfg)
+    assert np.allclose(seen[1].pose[:3, 3] - seen[1].prior[:3, 3], m.axes.tangent(seen[1].prior[:3, 3]))
