@@ -1,8 +1,10 @@
 """Tracking throughput per stage (issue 10, session 2), on a phantom sequence, one torch thread.
 
     .venv/bin/python benchmarks/bench_track_speed.py --sequence SEQ [--methods default steps-2-2 ...] [--frames 60]
+        [--loop VARIANT]
 
-The default track loop is run once on the sequence (its frames' priors are recorded, and its own
+The default track loop (or `--loop`: the `TrackingConfig` of a `bench_track_prior.VARIANTS` entry, e.g.
+`session2`) is run once on the sequence (its frames' priors are recorded, and its own
 per-frame time and loop overhead are reported); then every frame's registration is repeated from that
 frame's recorded prior by each method variant (`bench_track_prior.VARIANTS` method entries, and
 `diffrend-best`), the variants interleaved frame by frame so that the machine's load weighs on all of
@@ -34,13 +36,14 @@ def main() -> None:
     ap.add_argument("--sequence", type=Path, required=True, help="a simulated phantom sequence folder")
     ap.add_argument("--methods", nargs="+", default=["default", "steps-2-3", "steps-2-2", "sizes-24-48"])
     ap.add_argument("--frames", type=int, default=60, help="frames timed per method (after the first)")
+    ap.add_argument("--loop", default="default", help="the VARIANTS entry whose TrackingConfig the loop runs")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_speed.txt"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     seq = read_sequence(args.sequence)
     case = seq.case()
     records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, make_method(DEFAULT_METHOD),
-                           DEFAULT_METHOD, TrackingConfig())
+                           DEFAULT_METHOD, TrackingConfig(**VARIANTS[args.loop][1]))
     loop_ms = [r.ms - 1000.0 * (r.timings["read_s"] + r.timings["register_s"]) for r in records[1:]]
     read_ms = [1000.0 * r.timings["read_s"] for r in records[1:]]
     methods = {}
@@ -59,8 +62,8 @@ def main() -> None:
             times[name].append({**{s: 1000.0 * v for s, v in result.timings.items()},
                                 "register": 1000.0 * (time.perf_counter() - t0)})
     lines = machine_lines() + [
-        "", f"sequence {args.sequence.name}: {len(frames)} frames; the default loop's own work per frame (prior, gates, "
-            f"lumen projection, smoothing) median {np.median(loop_ms):.2f} ms, frame read {np.median(read_ms):.1f} ms",
+        "", f"sequence {args.sequence.name}: {len(frames)} frames; the {args.loop} loop's own work per frame (prior, "
+            f"gates incl. the verifier's axial gate, lumen projection, smoothing) median {np.median(loop_ms):.2f} ms, frame read {np.median(read_ms):.1f} ms",
         "", "| method | depth ms | refine ms (cast / optimise / select) | verify ms | register ms | end to end ms | fps |",
         "|---|---|---|---|---|---|---|"]
     for name, rows in times.items():

@@ -13,8 +13,12 @@ error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose).
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
 make the frame start from the tracker again. On an anchored frame the correction along the airway's
 axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
-kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). A result keeps only
-`rotation_gain` of its rotation correction (`damp_rotation`), and frames closer than `1 / register_hz`
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). On later frames the
+step along the axis is kept only where the verifier prefers it (`axial_gate`, `gate_correction`: the
+method's own verifier, `judge()`, scores the result with and without it). The rotation is the running
+mean of the frames' rotation measurements since the anchor (`rotation_mean`, `damp_rotation` by
+`1 / n`): the tracker's rotation error is mostly a fixed offset, which one frame's depth measures with
+more noise than the offset itself, and many frames measure well. Frames closer than `1 / register_hz`
 to the last registered one keep their prior without being registered (throughput).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
@@ -98,9 +102,10 @@ class TrackingConfig:
     (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
     ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
     rotation_gain: float = 0.5
-    """share of a result's rotation correction of the prior that is kept (before the gates; the
-    translation is the result's): the tracker's rotation error is small (0.03-0.045 rad on the phantom
-    sequences) and the loop's full rotation corrections were noisier than that (0.036-0.052 rad). On five
+    """(when `rotation_mean` is None, session 2) share of a result's rotation correction of the prior
+    that is kept (before the gates; the translation is the result's): the tracker's rotation error is
+    small (0.03-0.045 rad on the phantom sequences) and the loop's full rotation corrections were
+    noisier than that (0.036-0.052 rad). On five
     phantom sequences (`benchmarks/results/track_prior_rotation.txt`) 0.5 lowered the mean rotation error
     0.044 -> 0.039 rad at the same ATE (1.17 mm); 0 (the tracker's rotation) gave 0.037 rad but 1.19 mm.
     1: off (session 1)."""
@@ -113,25 +118,36 @@ class TrackingConfig:
     lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
     15 fps or less are registered on every frame."""
     rotation_mean: int | None = 20
-    """the rotation as a running mean of the frames' rotation measurements instead of `rotation_gain`:
+    """the rotation as a running mean of the frames' rotation measurements (replaces `rotation_gain`):
     the n-th registered frame since the last anchor whose result moved the pose keeps `1 / min(n,
-    rotation_mean)` of its rotation correction (the anchor's whole: n = 1), so that the rotation is
+    rotation_mean)` of its rotation correction (the anchor its whole, n = 1), so that the rotation is
     the mean of the n results' rotations, and beyond `rotation_mean` frames an exponential mean over
     about that many (which follows slow drift). The tracker's rotation error is mostly fixed (the
-    CT-to-patient registration) plus slow drift, and one frame's rotation is noisier than that error
-    while the mean of many is not (BENCHMARKS.md "Tracking, session 3"). None: off."""
+    CT-to-patient registration) plus slow drift; one frame's rotation from the depth is noisier than
+    that error (0.034-0.050 rad against the tracker's 0.027-0.045 on the phantom sequences), but the
+    mean of many is not. On five phantom sequences (BENCHMARKS.md "Tracking, session 3") 20 with the
+    axial gate gave a mean rotation error of 0.026 rad (tracker 0.037, session 2 0.039) at a mean ATE
+    RMSE of 1.13 mm (session 2 1.17); no limit (a pure mean) 0.027 rad, 50 0.026. None: off (session 2:
+    `rotation_gain`). A rejected result is no measurement."""
     rotation_gate: float | None = None
     """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
     correction of the prior is kept only if undoing it (the result's camera centre with the prior's
     rotation) raises the verifier's score by more than this share of the result's own score (the
     frame's residual: the noise floor of the score on that frame); otherwise the prior's rotation is
-    kept. `inf`: never (the prior's rotation, i.e. the tracker's since the last anchor). None: off.
-    Needs a method that offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every
-    correction."""
+    kept. `inf`: never (the tracker's rotation since the last anchor). None: off. Needs a method that
+    offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every correction. Off:
+    on the phantom sequences the score gain of a frame's rotation did not predict whether it was right
+    (the corrected rotation was better in 32-52 % of the frames at every threshold), and the gates at
+    0 / 0.5 / 1 left the rotation above the tracker's on two to four of five sequences; `inf` equals the
+    tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad)."""
     axial_gate: float | None = 0.0
     """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
     prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
-    by more than this share of the result's score. Anchored frames follow `anchor_axial_gain`. None: off."""
+    by more than this share of the result's score; at 0, only if the verifier prefers the pose with the
+    step to the pose without it. Anchored frames follow `anchor_axial_gain`. Needs the method's
+    `judge()`, as `rotation_gate`; two poses more are scored per registered frame (~3-4 ms). On the
+    five phantom sequences 0 lowered the mean ATE RMSE (with `rotation_mean` 20: 1.172 -> 1.132 mm, with
+    `rotation_gain` 0.5: 1.168 -> 1.148); 0.1 and 0.25 were worse on three of five. None: off."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -248,16 +264,20 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     noise); else T_prior's rotation is taken. Then the step along the unit `axis (3,)` is kept if the
     pose so far scores more than `axial_gate * s` below the same pose with T_prior's position along the
     axis; else that part is undone (`damp_axial` with gain 0). A gate that is None (or an axis that is
-    None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored.
+    None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored (two with
+    one gate).
     Returns the gated pose and whether the rotation and the axial step were kept."""
     T_reg, T_prior = np.asarray(T_reg, dtype=np.float64), np.asarray(T_prior, dtype=np.float64)
-    rot_kept = T_reg.copy()
-    rot_kept[:3, :3] = T_prior[:3, :3]
     if axis is None:
         axial_gate = None
-    C = [T_reg, rot_kept]
+    C = [T_reg]
+    if rotation_gate is not None:
+        rot_kept = T_reg.copy()
+        rot_kept[:3, :3] = T_prior[:3, :3]
+        C.append(rot_kept)
+    n = len(C)
     if axial_gate is not None:
-        C += [damp_axial(T, T_prior, axis, 0.0) for T in (T_reg, rot_kept)]
+        C += [damp_axial(T, T_prior, axis, 0.0) for T in C]
     finite = [g for g in (rotation_gate, axial_gate) if g is not None and math.isfinite(g)]
     s = np.asarray(judge(np.stack(C)), dtype=np.float64) if finite else np.full(len(C), np.nan)
     noise = float(s[0])
@@ -269,10 +289,10 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
             return False
         return s_without - s_with > gate * max(noise, 0.0)
 
-    keep_rot = observed(rotation_gate, s[0], s[1])
+    keep_rot = observed(rotation_gate, s[0], s[1]) if n == 2 else True
     i = 0 if keep_rot else 1
-    keep_ax = observed(axial_gate, s[i], s[i + 2]) if axial_gate is not None else True
-    pose = C[i] if keep_ax else C[i + 2]
+    keep_ax = observed(axial_gate, s[i], s[n + i]) if axial_gate is not None else True
+    pose = C[i] if keep_ax else C[n + i]
     return pose.copy(), keep_rot, keep_ax
 
 
