@@ -136,10 +136,11 @@ class TrackingConfig:
     frame's residual: the noise floor of the score on that frame); otherwise the prior's rotation is
     kept. `inf`: never (the tracker's rotation since the last anchor). None: off. Needs a method that
     offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every correction. Off:
-    on the phantom sequences the score gain of a frame's rotation did not predict whether it was right
-    (the corrected rotation was better in 32-52 % of the frames at every threshold), and the gates at
-    0 / 0.5 / 1 left the rotation above the tracker's on two to four of five sequences; `inf` equals the
-    tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad)."""
+    on five phantom sequences the score gain of a frame's rotation correction did not predict whether
+    it was right (right on 26-71 % of the frames whatever the threshold, and the sum of the
+    improvements negative on four of five; `benchmarks/bench_track_observability.py`), and the gates
+    at 0 / 0.5 / 1 left the rotation above the tracker's on two to five of five sequences; `inf`
+    equals the tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad)."""
     axial_gate: float | None = 0.0
     """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
     prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
