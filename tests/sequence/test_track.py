@@ -112,3 +112,25 @@ def test_slicer_curves(tracked, small_sequence):
     assert len(curve["controlPoints"]) == 16
     assert np.allclose(curve["controlPoints"][-1]["position"], est[-1], atol=1e-3)
     assert (out / "tracker.mrk.json").is_file() and (out / "gt.mrk.json").is_file()
+
+
+def test_track_refiner_offers_its_verifier_as_the_judge(small_sequence):
+    from bronchopt.register.base import Frame
+    from bronchopt.register.tracking import track_refiner
+    from bronchopt.sequence.io import read_sequence
+
+    seq = read_sequence(small_sequence)
+    case = seq.case()
+    m = track_refiner()
+    assert m.judge() is None  # no frame yet
+    k = len(seq) // 2
+    r = m.register(Frame(case=case.name, frame_id=k, rgb=seq.rgb(k)), case, seq.tracker[k], seq.camera)
+    judge = m.judge()
+    parts, _ = m.parts_for(case)
+    ev = parts.verifier.evidence(m.depth(Frame(case=case.name, frame_id=k, rgb=seq.rgb(k)), seq.camera),
+                                 seq.tracker[k], Frame(case=case.name, frame_id=k, rgb=seq.rgb(k)))
+    poses = np.stack([r.pose, seq.tracker[k]])
+    assert np.allclose(judge(poses), parts.verifier.score(poses, ev, seq.camera))
+    blank = np.zeros_like(seq.rgb(k))
+    m.register(Frame(case=case.name, frame_id=k, rgb=blank), case, seq.tracker[k], seq.camera)
+    assert m.judge() is None  # a frame with no evidence offers no judge
