@@ -13,8 +13,12 @@ error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose).
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
 make the frame start from the tracker again. On an anchored frame the correction along the airway's
 axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
-kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). A result keeps only
-`rotation_gain` of its rotation correction (`damp_rotation`), and frames closer than `1 / register_hz`
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). On later frames the
+step along the axis is kept only where the verifier prefers it (`axial_gate`, `gate_correction`: the
+method's own verifier, `judge()`, scores the result with and without it). The rotation is the running
+mean of the frames' rotation measurements since the anchor (`rotation_mean`, `damp_rotation` by
+`1 / n`): the tracker's rotation error is mostly a fixed offset, which one frame's depth measures with
+more noise than the offset itself, and many frames measure well. Frames closer than `1 / register_hz`
 to the last registered one keep their prior without being registered (throughput).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
@@ -98,9 +102,10 @@ class TrackingConfig:
     (session 1). Chosen on five phantom sequences (BENCHMARKS.md "Tracking, session 2"): 0 gave mean
     ATE 1.16 mm against 1.45 (session 1); damping every frame's axial correction (0.3) was worse."""
     rotation_gain: float = 0.5
-    """share of a result's rotation correction of the prior that is kept (before the gates; the
-    translation is the result's): the tracker's rotation error is small (0.03-0.045 rad on the phantom
-    sequences) and the loop's full rotation corrections were noisier than that (0.036-0.052 rad). On five
+    """(when `rotation_mean` is None, session 2) share of a result's rotation correction of the prior
+    that is kept (before the gates; the translation is the result's): the tracker's rotation error is
+    small (0.03-0.045 rad on the phantom sequences) and the loop's full rotation corrections were
+    noisier than that (0.036-0.052 rad). On five
     phantom sequences (`benchmarks/results/track_prior_rotation.txt`) 0.5 lowered the mean rotation error
     0.044 -> 0.039 rad at the same ATE (1.17 mm); 0 (the tracker's rotation) gave 0.037 rad but 1.19 mm.
     1: off (session 1)."""
@@ -112,6 +117,38 @@ class TrackingConfig:
     cost 0.03-0.07 mm of ATE RMSE (1.00 -> 1.06, 1.16 -> 1.19, 1.20 -> 1.27, 1.25 -> 1.30 mm) and
     lowered the rotation error on three (`benchmarks/results/track_prior_rate.txt`); sequences at
     15 fps or less are registered on every frame."""
+    rotation_mean: int | None = 20
+    """the rotation as a running mean of the frames' rotation measurements (replaces `rotation_gain`):
+    the n-th registered frame since the last anchor whose result moved the pose keeps `1 / min(n,
+    rotation_mean)` of its rotation correction (the anchor its whole, n = 1), so that the rotation is
+    the mean of the n results' rotations, and beyond `rotation_mean` frames an exponential mean over
+    about that many (which follows slow drift). The tracker's rotation error is mostly fixed (the
+    CT-to-patient registration) plus slow drift; one frame's rotation from the depth is noisier than
+    that error (0.034-0.050 rad against the tracker's 0.027-0.045 on the phantom sequences), but the
+    mean of many is not. On five phantom sequences (BENCHMARKS.md "Tracking, session 3") 20 with the
+    axial gate gave a mean rotation error of 0.026 rad (tracker 0.037, session 2 0.039) at a mean ATE
+    RMSE of 1.13 mm (session 2 1.17); no limit (a pure mean) 0.027 rad, 50 0.026. None: off (session 2:
+    `rotation_gain`). A rejected result is no measurement."""
+    rotation_gate: float | None = None
+    """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
+    correction of the prior is kept only if undoing it (the result's camera centre with the prior's
+    rotation) raises the verifier's score by more than this share of the result's own score (the
+    frame's residual: the noise floor of the score on that frame); otherwise the prior's rotation is
+    kept. `inf`: never (the tracker's rotation since the last anchor). None: off. Needs a method that
+    offers its verifier (`judge()`, e.g. `track-refiner`); other methods keep every correction. Off:
+    on five phantom sequences the score gain of a frame's rotation correction did not predict whether
+    it was right (right on 26-71 % of the frames whatever the threshold, and the sum of the
+    improvements negative on four of five; `benchmarks/bench_track_observability.py`), and the gates
+    at 0 / 0.5 / 1 left the rotation above the tracker's on two to five of five sequences; `inf`
+    equals the tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad)."""
+    axial_gate: float | None = 0.0
+    """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
+    prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
+    by more than this share of the result's score; at 0, only if the verifier prefers the pose with the
+    step to the pose without it. Anchored frames follow `anchor_axial_gain`. Needs the method's
+    `judge()`, as `rotation_gate`; two poses more are scored per registered frame (~3-4 ms). On the
+    five phantom sequences 0 lowered the mean ATE RMSE (with `rotation_mean` 20: 1.172 -> 1.132 mm, with
+    `rotation_gain` 0.5: 1.168 -> 1.148); 0.1 and 0.25 were worse on three of five. None: off."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -131,6 +168,12 @@ class TrackingConfig:
             raise ValueError(f"anchor_axial_gain must be in [0, 1], got {self.anchor_axial_gain}")
         if self.lumen_margin_mm is not None and not self.lumen_margin_mm >= 0:
             raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
+        if self.rotation_mean is not None and self.rotation_mean < 1:
+            raise ValueError(f"rotation_mean must be >= 1 or None, got {self.rotation_mean}")
+        for name in ("rotation_gate", "axial_gate"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise ValueError(f"{name} must be >= 0 (inf: never) or None, got {v}")
 
 
 def prior_pose(T_prev: np.ndarray, E_prev: np.ndarray, E_cur: np.ndarray) -> np.ndarray:
@@ -210,6 +253,50 @@ def damp_rotation(T_reg: np.ndarray, T_prior: np.ndarray, gain: float) -> np.nda
     return T
 
 
+def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.ndarray], np.ndarray],
+                    axis: np.ndarray | None, rotation_gate: float | None,
+                    axial_gate: float | None) -> tuple[np.ndarray, bool, bool]:
+    """The per-axis observability gate: T_reg (4, 4) with each part of its correction of T_prior kept
+    only where the frame's evidence observes it.
+
+    `judge(poses (B, 4, 4)) -> (B,)` is the verifier's score of the frame (lower is better). The
+    rotation correction is kept if T_reg scores more than `rotation_gate * s` below T_reg with
+    T_prior's rotation, `s` the score of T_reg itself (the frame's residual, the scale of the score's
+    noise); else T_prior's rotation is taken. Then the step along the unit `axis (3,)` is kept if the
+    pose so far scores more than `axial_gate * s` below the same pose with T_prior's position along the
+    axis; else that part is undone (`damp_axial` with gain 0). A gate that is None (or an axis that is
+    None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored (two with
+    one gate).
+    Returns the gated pose and whether the rotation and the axial step were kept."""
+    T_reg, T_prior = np.asarray(T_reg, dtype=np.float64), np.asarray(T_prior, dtype=np.float64)
+    if axis is None:
+        axial_gate = None
+    C = [T_reg]
+    if rotation_gate is not None:
+        rot_kept = T_reg.copy()
+        rot_kept[:3, :3] = T_prior[:3, :3]
+        C.append(rot_kept)
+    n = len(C)
+    if axial_gate is not None:
+        C += [damp_axial(T, T_prior, axis, 0.0) for T in C]
+    finite = [g for g in (rotation_gate, axial_gate) if g is not None and math.isfinite(g)]
+    s = np.asarray(judge(np.stack(C)), dtype=np.float64) if finite else np.full(len(C), np.nan)
+    noise = float(s[0])
+
+    def observed(gate: float | None, s_with: float, s_without: float) -> bool:
+        if gate is None:
+            return True
+        if not (math.isfinite(gate) and math.isfinite(noise) and math.isfinite(s_with)):
+            return False
+        return s_without - s_with > gate * max(noise, 0.0)
+
+    keep_rot = observed(rotation_gate, s[0], s[1]) if n == 2 else True
+    i = 0 if keep_rot else 1
+    keep_ax = observed(axial_gate, s[i], s[n + i]) if axial_gate is not None else True
+    pose = C[i] if keep_ax else C[n + i]
+    return pose.copy(), keep_rot, keep_ax
+
+
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
@@ -250,7 +337,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         raise InputError(f"The method {method_name!r} needs the true depth, which tracking never gives a method.")
     records: list[TrackRecord] = []
     rejected_run = 0
-    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 else None
+    measured = 0  # rotation measurements since the last anchor (`rotation_mean`)
+    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None else None
     last_registered = -math.inf
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
@@ -276,7 +364,22 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         result = check_result(method.register(Frame(case=case.name, frame_id=k, rgb=rgb), case, prior, camera),
                               method_name)
         t2 = time.perf_counter()
-        if config.rotation_gain < 1.0:
+        judge = getattr(method, "judge", None)
+        judge = judge() if callable(judge) else None
+        gated = config.rotation_gate is not None or (config.axial_gate is not None and not anchored)
+        if gated and judge is not None and not np.array_equal(result.pose, prior):
+            axis = axes.tangent(prior[:3, 3]) if config.axial_gate is not None and not anchored else None
+            pose, _, _ = gate_correction(result.pose, prior, judge, axis, config.rotation_gate,
+                                         config.axial_gate if axis is not None else None)
+            result = replace(result, pose=pose)
+        t3 = time.perf_counter()
+        if anchored:
+            measured = 0
+        counted = config.rotation_mean is not None and not np.array_equal(result.pose, prior)
+        if counted:
+            measured += 1
+            result = replace(result, pose=damp_rotation(result.pose, prior, 1.0 / min(measured, config.rotation_mean)))
+        elif config.rotation_mean is None and config.rotation_gain < 1.0:
             result = replace(result, pose=damp_rotation(result.pose, prior, config.rotation_gain))
         dt, dr = translation_error_mm(prior, result.pose), rotation_error_rad(prior, result.pose)
         lim_t, lim_r = ((config.max_anchor_mm, config.max_anchor_rad) if anchored
@@ -295,7 +398,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         accepted = not reason
         if accepted:
             pose = result.pose
-            if anchored and axes is not None:
+            if anchored and axes is not None and config.anchor_axial_gain < 1.0:
                 pose = damp_axial(pose, prior, axes.tangent(prior[:3, 3]), config.anchor_axial_gain)
             if config.smoothing == "blend" and not anchored:
                 pose = blend_toward(pose, prior, config.smoothing_gain)
@@ -303,9 +406,10 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         else:
             pose = prior
             rejected_run += 1
+            measured -= counted  # a rejected result is no measurement
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
-        timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1}
+        timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1, "gate_s": t3 - t2}
         records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
                                    confidence=conf, accepted=accepted, anchored=anchored, reason=reason,
                                    ms=1000.0 * (time.perf_counter() - t0), timings=timings))
