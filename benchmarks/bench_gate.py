@@ -50,8 +50,8 @@ def rows_for(ds_dir: Path, n: int, depth_net: Path | None = None) -> list[tuple]
     seen: list = []
     decide = Verifier.decide
 
-    def logging_decide(self, candidates, evidence, camera):
-        d = decide(self, candidates, evidence, camera)
+    def logging_decide(self, candidates, evidence, camera, **kw):
+        d = decide(self, candidates, evidence, camera, **kw)
         seen.append(d.scores)
         return d
 
