@@ -1,0 +1,40 @@
+"""Shipped methods with candidate weights, for choosing weights on phantoms (`evaluate --method`).
+
+    BRONCHOPT_DEPTH_NET=PATH BRONCHOPT_MAX_SCORE=0.005 PYTHONPATH=benchmarks \
+        .venv/bin/bronchopt evaluate DATASET --method candidates:diffrend_best --out RESULTS
+    BRONCHOPT_WEIGHTS_DIR=DIR PYTHONPATH=benchmarks \
+        .venv/bin/bronchopt evaluate DATASET --method candidates:bronchopt --out RESULTS
+
+`BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_MAX_SCORE`: the
+verifier's `max_score` (default: `VerifierConfig`'s); `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
+encoder and pose-head files under their shipped names (default: the package's). Everything else is
+the shipped `diffrend-best` / `bronchopt`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from bronchopt.models.checkpoint import WEIGHTS_DIR
+from bronchopt.models.depth_net import load_depth_estimator
+from bronchopt.register import pipeline
+from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
+from bronchopt.register.verify import VerifierConfig
+
+
+def _verifier() -> VerifierConfig:
+    gate = os.environ.get("BRONCHOPT_MAX_SCORE")
+    return VerifierConfig() if gate is None else VerifierConfig(max_score=float(gate))
+
+
+def diffrend_best() -> DiffRendMethod:
+    """`diffrend-best` with the environment's depth network and gate (see the module docstring)."""
+    path = os.environ.get("BRONCHOPT_DEPTH_NET") or None
+    return DiffRendMethod(**VARIANTS["diffrend-best"], estimator=load_depth_estimator(path), verifier=_verifier())
+
+
+def bronchopt() -> pipeline.BronchOptPipeline:
+    """`bronchopt` with the environment's encoder / pose-head folder and gate (see the module docstring)."""
+    weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
+    return pipeline.shipped_pipeline(**pipeline.VARIANTS["bronchopt"], weights=weights, verifier=_verifier())
