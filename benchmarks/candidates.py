@@ -7,8 +7,9 @@
 
 `BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s); `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
-encoder and pose-head files under their shipped names (default: the package's). Everything else is
-the shipped `diffrend-best` / `bronchopt`.
+encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
+the pose head's steps per round (default: the head's own). Everything else is the shipped
+`diffrend-best` / `bronchopt`.
 """
 
 from __future__ import annotations
@@ -37,4 +38,6 @@ def diffrend_best() -> DiffRendMethod:
 def bronchopt() -> pipeline.BronchOptPipeline:
     """`bronchopt` with the environment's encoder / pose-head folder and gate (see the module docstring)."""
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
-    return pipeline.shipped_pipeline(**pipeline.VARIANTS["bronchopt"], weights=weights, verifier=_verifier())
+    steps = os.environ.get("BRONCHOPT_POSE_STEPS")
+    return pipeline.shipped_pipeline(**pipeline.VARIANTS["bronchopt"], weights=weights, verifier=_verifier(),
+                                     pose_steps=None if steps is None else int(steps))
