@@ -6,7 +6,8 @@
         .venv/bin/bronchopt evaluate DATASET --method candidates:bronchopt --out RESULTS
 
 `BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_MAX_SCORE`: the
-verifier's `max_score` (default: `VerifierConfig`'s); `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
+verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
+`relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the head's own). Everything else is the shipped
 `diffrend-best` / `bronchopt`.
@@ -25,8 +26,11 @@ from bronchopt.register.verify import VerifierConfig
 
 
 def _verifier() -> VerifierConfig:
-    gate = os.environ.get("BRONCHOPT_MAX_SCORE")
-    return VerifierConfig() if gate is None else VerifierConfig(max_score=float(gate))
+    gate, relative = os.environ.get("BRONCHOPT_MAX_SCORE"), os.environ.get("BRONCHOPT_RELATIVE_GATE")
+    changes = {} if gate is None else {"max_score": float(gate)}
+    if relative is not None:
+        changes["relative_gate"] = float(relative)
+    return VerifierConfig(**changes)
 
 
 def diffrend_best() -> DiffRendMethod:

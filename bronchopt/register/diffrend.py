@@ -107,17 +107,20 @@ class CaseParts:
         return cls(raycaster, ref, Verifier(ref.scene, refiner, verifier),
                    None if hypotheses is None else Hypotheses(case.tree, hypotheses))
 
-    def starts(self, evidence: Evidence, camera: Camera) -> np.ndarray | None:
-        """The hypotheses near `evidence.T_init` that join the refiner's starts (`(K, 4, 4)`): all
-        scored at the coarse size in one batch, the best that differ kept. None when off or none near."""
+    def starts(self, evidence: Evidence, camera: Camera) -> tuple[np.ndarray | None, float]:
+        """The hypotheses near `evidence.T_init` that join the refiner's starts (`(K, 4, 4)`, None
+        when off or none near): all scored at the coarse size in one batch, the best that differ kept;
+        and the median of those finite scores, the frame's own score scale (NaN when none)."""
         if self.hypotheses is None:
-            return None
+            return None, float("nan")
         C = self.hypotheses.candidates(evidence.T_init)
         if len(C) == 0:
-            return None
+            return None, float("nan")
         scores = self.verifier.score(C, evidence, camera, size=self.hypotheses.config.coarse_size)
+        finite = scores[np.isfinite(scores)]
+        scale = float(np.median(finite)) if len(finite) else float("nan")
         kept = self.hypotheses.select(C, scores)
-        return kept if len(kept) else None
+        return (kept if len(kept) else None), scale
 
     def candidates(self, result: RefineResult, limit: int = 64) -> tuple[np.ndarray, np.ndarray]:
         """The refiner's candidates for the verifier `(N, 4, 4)` and their known verifier scores
@@ -142,13 +145,14 @@ class CaseParts:
     def refine(self, evidence: Evidence, camera: Camera, T_start: np.ndarray | None = None,
                hypotheses: bool = True) -> RefineResult:
         """The refiner from `T_start (4, 4)` (default `evidence.T_init`) and, if `hypotheses`, the
-        hypotheses near `T_init`; its timings gain `hypotheses_s`."""
+        hypotheses near `T_init`; its timings gain `hypotheses_s`, its `scale` the frame's score scale
+        from the hypotheses (`starts`)."""
         t0 = time.perf_counter()
-        starts = self.starts(evidence, camera) if hypotheses else None
+        starts, scale = self.starts(evidence, camera) if hypotheses else (None, float("nan"))
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
         result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
-        return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings})
+        return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings}, scale=scale)
 
 
 class DiffRendMethod:
@@ -220,7 +224,7 @@ class DiffRendMethod:
             # the refiner started from T_init, so its loss of T_init (losses[0]) is T_init's score
             s_init = result.losses[0] if parts.scores_are_losses else np.nan
             decision = parts.verifier.decide(np.concatenate([T_init[None], C]), evidence, camera,
-                                             known=np.r_[s_init, known])
+                                             known=np.r_[s_init, known], scale=result.scale)
         trajectory = result.trajectory
         if decision.index == 0 and not np.array_equal(trajectory[-1], T_init):
             trajectory = np.concatenate([trajectory, T_init[None]])

@@ -169,6 +169,7 @@ class BronchOptPipeline:
         # every score is computed once: the refiner's own losses where they are the verifier's, and
         # each decision's scores carried to the next (`Verifier.decide(known=...)`)
         T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
+        scale = float("nan")  # the frame's score scale, from the first round's hypotheses
         for k in range(cfg.rounds):
             steps = []
             if head:
@@ -185,6 +186,7 @@ class BronchOptPipeline:
                 with timer("refine_s"):
                     start = steps[-1] if steps else T  # candidates[len(steps)]
                     result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
+                    scale = result.scale if k == 0 else scale
                 C, kn = parts.candidates(result)
                 if parts.scores_are_losses:
                     known[len(steps)] = result.losses[0]
@@ -192,11 +194,12 @@ class BronchOptPipeline:
                 known += list(kn)
                 trajectory += list(result.trajectory[1:])
             with timer("verify_s"):
-                d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known))
+                d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known), scale=scale)
             T, s_T = d.pose, d.scores[d.index]
             s_init = d.scores[0] if k == 0 else s_init
         with timer("verify_s"):
-            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]))
+            decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]),
+                                             scale=scale)
         if not np.array_equal(trajectory[-1], decision.pose):
             trajectory.append(decision.pose)
         return RegistrationResult(pose=decision.pose, trajectory=np.stack(trajectory), timings=timer.seconds,

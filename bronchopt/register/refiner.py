@@ -197,12 +197,16 @@ class RefineResult:
             `losses[-1]` the result's.
         timings: stage -> seconds: `cast_s` (Embree), `optimise_s` (torch steps, cast excluded),
             `select_s` (scoring the trajectory at the finest size, cast included).
+        scale: the frame's own score scale, set by `CaseParts.refine` when it scored hypotheses: their
+            median coarse verifier score (the evidence gate relative to the frame,
+            `VerifierConfig.relative_gate`); NaN otherwise.
     """
 
     pose: np.ndarray
     trajectory: np.ndarray
     losses: np.ndarray
     timings: dict[str, float]
+    scale: float = float("nan")
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,12 @@ class VerifierConfig:
     206-207, `make-dataset --mode benchmark --seed 0`, default and randomised looks, diffrend-best; the
     plateau 0.004-0.005 cut the share made worse from 49 % to 0.8 % (randomised) and 8.3 % to 5.8 %
     (default) for 1.6 / 2.5 points of the precise share; confirmed on `--seed 1` (57 -> 4.2 %, 8.3 -> 4.2 %)."""
+    relative_gate: float | None = None
+    """the evidence gate relative to the frame: the best candidate replaces the incumbent only if it
+    scores at most this share of the frame's own score scale (the median coarse score of the
+    hypotheses near `T_init`, `CaseParts.starts`; decisions without one skip this gate). None: off.
+    Unlike `max_score` it does not depend on the depth network's or the anatomy's score scale
+    (BENCHMARKS.md "Session 3: an evidence gate relative to the frame")."""
     noise: float = 0.01
     """score scale of the confidence `1 - exp(-gain / noise)`."""
     blank_std: float = 2.0
@@ -83,6 +89,8 @@ class VerifierConfig:
             raise ValueError("size must be >= 8 px")
         if min(self.prior_rot, self.prior_trans, self.shading, self.min_gain) < 0 or self.noise <= 0:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
+        if self.relative_gate is not None and not self.relative_gate > 0:
+            raise ValueError("relative_gate must be > 0 (None: off)")
         if not self.max_score > 0:
             raise ValueError("max_score must be > 0 (inf: off)")
         check_literals(self)
@@ -194,10 +202,11 @@ class Verifier:
         return bool(grey.std() >= cfg.blank_std and dark < 0.99 and bright < 0.99)
 
     def decide(self, candidates: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera,
-               known: np.ndarray | None = None) -> Decision:
+               known: np.ndarray | None = None, scale: float = float("nan")) -> Decision:
         """Choose among `candidates (N, 4, 4)`, the first of which is the incumbent (`T_init`, or the
         current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`,
-        is at most `max_score` and the frame has evidence; else the incumbent. The confidence is
+        is at most `max_score` (and, with `relative_gate`, at most that share of the frame's score
+        `scale`, when finite) and the frame has evidence; else the incumbent. The confidence is
         relative to the incumbent. `known (N,)`: scores already computed for this evidence (e.g. the
         refiner's own finest-level losses when `same_as_refiner`, or an earlier decision's), NaN where
         still to be scored; only those are rendered."""
@@ -215,7 +224,9 @@ class Verifier:
         gain = float(scores[0] - scores[best]) if np.isfinite(scores[best]) else 0.0
         if not np.isfinite(scores[0]):
             gain = np.inf if np.isfinite(scores[best]) else 0.0
-        if best == 0 or gain < self.config.min_gain or not scores[best] <= self.config.max_score:
+        relative = self.config.relative_gate is not None and np.isfinite(scale)
+        if (best == 0 or gain < self.config.min_gain or not scores[best] <= self.config.max_score
+                or (relative and not scores[best] <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
 
