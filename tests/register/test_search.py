@@ -101,3 +101,35 @@ def test_the_refiner_losses_reused_as_scores_are_the_verifiers_scores(small_case
     result = parts.refine(ev, camera)
     scores = parts.verifier.score(np.stack([T0, result.pose]), ev, camera)
     np.testing.assert_allclose(result.losses[[0, -1]], scores, rtol=1e-5)
+
+
+def test_the_frames_scale_is_the_median_coarse_score_of_its_hypotheses(small_case, camera):
+    method = DiffRendMethod(**VARIANTS["diffrend-oracle"])
+    parts = method.parts_for(small_case)[0]
+    T_gt = centerline_poses(small_case, n=1, seed=45)[0]
+    ev = Evidence(true_depth(parts.refiner.renderer, T_gt, camera), _far(T_gt, 2.0, 0.2, seed=6))
+    C = parts.hypotheses.candidates(ev.T_init)
+    coarse = parts.verifier.score(C, ev, camera, size=parts.hypotheses.config.coarse_size)
+    kept, scale = parts.starts(ev, camera)
+    assert len(C) > 0 and kept is not None
+    assert scale == pytest.approx(float(np.median(coarse[np.isfinite(coarse)])))
+    assert parts.refine(ev, camera).scale == pytest.approx(scale)
+    assert np.isnan(parts.refine(ev, camera, hypotheses=False).scale)
+
+
+def test_the_methods_pass_the_frames_scale_to_the_relative_gate(small_case, camera):
+    from bronchopt.register.verify import VerifierConfig
+
+    T_gt = centerline_poses(small_case, n=1, seed=46)[0]
+    T0 = _far(T_gt, 2.0, 0.2, seed=7)
+    depth = true_depth(DiffRendMethod(**VARIANTS["diffrend-oracle"]).parts_for(small_case)[0].refiner.renderer,
+                       T_gt, camera)
+    frame = Frame(small_case.name, 0, _rgb(depth.shape), true_depth=depth)
+    # no candidate can score below a billionth of the frame's scale: T_init stays
+    strict = DiffRendMethod(**VARIANTS["diffrend-oracle"], verifier=VerifierConfig(relative_gate=1e-9))
+    kept = strict.register(frame, small_case, T0, camera)
+    np.testing.assert_array_equal(kept.pose, T0)
+    assert kept.confidence == 0.0
+    loose = DiffRendMethod(**VARIANTS["diffrend-oracle"], verifier=VerifierConfig(relative_gate=10.0))
+    moved = loose.register(frame, small_case, T0, camera)
+    assert translation_error_mm(moved.pose, T_gt) < translation_error_mm(T0, T_gt)

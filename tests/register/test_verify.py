@@ -133,3 +133,22 @@ def test_every_builtin_method_describes_itself():
         json.dumps(d)  # JSON-serialisable provenance
         assert all(isinstance(w, str) for w in d["weights"])
     assert make_method("bronchopt").describe()["weights"][0].endswith("encoder.pt")
+
+
+def test_the_relative_gate_judges_the_best_candidate_against_the_frames_scale(small_case, renderer, camera,
+                                                                               verifier):
+    T_gt = centerline_poses(small_case, n=1, seed=33)[0]
+    d = true_depth(renderer, T_gt, camera)
+    wrong = _perturbed(T_gt, 1, seed=6)[0]
+    C, ev = np.stack([wrong, T_gt]), Evidence(d, wrong)
+    s_best = float(verifier.score(T_gt, ev, camera)[0])
+    gated = Verifier(verifier.scene, config=VerifierConfig(max_score=np.inf, relative_gate=0.5))
+    # the truth moves the pose when it scores below half the frame's scale, not when above
+    assert gated.decide(C, ev, camera, scale=4.0 * s_best + 1e-9).index == 1
+    assert gated.decide(C, ev, camera, scale=1.0 * s_best).index == 0
+    # without a scale (no hypotheses scored) the gate is skipped; off (None) it ignores the scale
+    assert gated.decide(C, ev, camera).index == 1
+    ungated = Verifier(verifier.scene, config=VerifierConfig(max_score=np.inf))
+    assert ungated.decide(C, ev, camera, scale=1e-12).index == 1
+    with pytest.raises(ValueError):
+        VerifierConfig(relative_gate=0.0)
