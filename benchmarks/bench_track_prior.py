@@ -94,6 +94,15 @@ VARIANTS: dict[str, tuple] = {
     "rot-mean-inf-ax-gate-0.1": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.1)),
     "rot-mean-20-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=20, axial_gate=0.0)),  # = session 3's default
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
+    # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
+    "pull-0.02": (DEFAULT_METHOD, {"tracker_pull": 0.02}),
+    "pull-0.05": (DEFAULT_METHOD, {"tracker_pull": 0.05}),
+    "pull-0.1": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
+    # session 4: the lumen projection not carried into the next prior (`lumen_carry`)
+    "no-lumen-carry": (DEFAULT_METHOD, {"lumen_carry": False}),
+    "no-lumen-carry-pull-0.02": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.02}),
+    "no-lumen-carry-pull-0.05": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.05}),
+    "no-lumen-carry-pull-0.1": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.1}),
 }
 
 
@@ -103,9 +112,18 @@ def _parse_sequence(spec: str) -> tuple[str, int, float, float]:
     return case, int(seed), float(fps), float(div[0]) if div else 0.0
 
 
-def run_variant(seq, case, method_name, overrides: dict) -> tuple[list, float]:
-    """`method_name`: a registered method, or a factory of one (a `track_refiner` variant)."""
+def run_variant(seq, case, method_name, overrides: dict, depth_noise: float = 0.0,
+                noise_seed: int = 0) -> tuple[list, float]:
+    """`method_name`: a registered method, or a factory of one (a `track_refiner` variant).
+    `depth_noise` > 0: the method's depth estimate is made poorer by `noisy_depth.NoisyDepth` (SI of the
+    added log-depth noise, seeded by `noise_seed`), a stress condition of session 4."""
     method = method_name() if callable(method_name) else make_method(method_name)
+    if depth_noise > 0:
+        from bronchopt.models.depth_net import load_depth_estimator
+        from bronchopt.register.diffrend import DepthSource
+        from noisy_depth import NoisyDepth
+
+        method.depth = DepthSource("estimate", NoisyDepth(load_depth_estimator(), depth_noise, noise_seed))
     method_name = getattr(method_name, "__name__", method_name)
     t0 = time.perf_counter()
     records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, method, method_name,
@@ -134,6 +152,8 @@ def main() -> None:
                     default=["phantom0:0:10", "ph100:1:15", "ph100:7:15", "ph100:5:30", "phantom0:5:30:3"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--depth-noise", type=float, nargs="+", default=[0.0],
+                    help="stress conditions: SI of the log-depth noise added to the estimate (0: clean)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_prior.txt"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -149,12 +169,15 @@ def main() -> None:
                 seed=seed, seconds=args.seconds, fps=fps, divergence_mm=div), progress=False)
         seq = read_sequence(seq_dir)
         case = seq.case()
-        for name in args.variants:
-            method_name, overrides = VARIANTS[name]
-            records, _ = run_variant(seq, case, method_name, overrides)
-            np.save(seq_dir.parent / f"{seq_dir.name}__{name}.npy", np.stack([r.pose for r in records]))
-            lines.append(row(f"{name_seq} / {name}", seq, case, records))
-            print(lines[-1], flush=True)
+        for noise in args.depth_noise:
+            for name in args.variants:
+                method_name, overrides = VARIANTS[name]
+                records, _ = run_variant(seq, case, method_name, overrides, noise, seed)
+                tag = f"{name}" + (f"__noise{noise:g}" if noise > 0 else "")
+                np.save(seq_dir.parent / f"{seq_dir.name}__{tag}.npy", np.stack([r.pose for r in records]))
+                lines.append(row(f"{name_seq} / {name}" + (f" / depth noise SI {noise:g}" if noise > 0 else ""),
+                                 seq, case, records))
+                print(lines[-1], flush=True)
     write_results("\n".join(lines) + "\n", args.out)
 
 

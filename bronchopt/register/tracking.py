@@ -149,6 +149,19 @@ class TrackingConfig:
     `judge()`, as `rotation_gate`; two poses more are scored per registered frame (~3-4 ms). On the
     five phantom sequences 0 lowered the mean ATE RMSE (with `rotation_mean` 20: 1.172 -> 1.132 mm, with
     `rotation_gain` 0.5: 1.168 -> 1.148); 0.1 and 0.25 were worse on three of five. None: off."""
+    tracker_pull: float = 0.0
+    """on every registered frame the kept pose is pulled this share of the way towards the tracker's
+    pose on SE(3) (`blend_toward`): a leak that bounds how far biased corrections can carry the
+    trajectory from the tracker (0: off). Session 4 (BENCHMARKS.md "Tracking, session 4")."""
+    lumen_carry: bool = True
+    """True (sessions 2-3): the pose moved into the lumen (`lumen_margin_mm`) is what the next frame's
+    prior is composed from, so every projection of a frame that nothing measured becomes part of the
+    correction and is carried on. False: the loop carries the unprojected state — a frame whose
+    registration did not move the pose (or was rejected, or not registered) keeps the offset from the
+    tracker that the last measurement set, and the lumen projection shapes only the output and the
+    method's start. Session 4: with a poor depth estimate the projections alone carried a phantom
+    trajectory from 4.4 to 9.5 mm off while the tracker was 2-3 mm off (BENCHMARKS.md "Tracking,
+    session 4")."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
@@ -158,6 +171,8 @@ class TrackingConfig:
         check_literals(self)
         if not 0.0 <= self.smoothing_gain <= 1.0:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
+        if not 0.0 <= self.tracker_pull <= 1.0:
+            raise ValueError(f"tracker_pull must be in [0, 1], got {self.tracker_pull}")
         if self.reanchor_after < 1:
             raise ValueError("reanchor_after must be at least 1")
         if not 0.0 <= self.rotation_gain <= 1.0:
@@ -340,20 +355,25 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     measured = 0  # rotation measurements since the last anchor (`rotation_mean`)
     axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None else None
     last_registered = -math.inf
+    state = tracker[0]  # the pose the next prior is composed from (`lumen_carry`)
     for k in range(len(times)):
         anchored = k == 0 or rejected_run >= config.reanchor_after
         if anchored:
             rejected_run = 0
-        prior = tracker[k].copy() if anchored else prior_pose(records[-1].pose, tracker[k - 1], tracker[k])
+        prior = tracker[k].copy() if anchored else prior_pose(state, tracker[k - 1], tracker[k])
         if not anchored and _implausible(prior, tracker[k], config):
             anchored, prior, rejected_run = True, tracker[k].copy(), 0
+        prior_state = prior  # what the loop carries when nothing measures this frame (`lumen_carry`)
         if config.lumen_margin_mm is not None:
             prior = into_lumen(prior, case.sdf, config.lumen_margin_mm)
+        if config.lumen_carry:
+            prior_state = prior
         t0 = time.perf_counter()
         rgb = frames(k)
         t1 = time.perf_counter()
         too_soon = config.register_hz is not None and times[k] - last_registered < (1.0 - 1e-3) / config.register_hz
         if too_soon and not anchored:
+            state = prior_state
             records.append(TrackRecord(t=float(times[k]), prior=prior, registered=prior, pose=prior,
                                        confidence=math.nan, accepted=False, anchored=False, reason="not registered",
                                        ms=1000.0 * (time.perf_counter() - t0), timings={"read_s": t1 - t0}))
@@ -407,8 +427,15 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             pose = prior
             rejected_run += 1
             measured -= counted  # a rejected result is no measurement
+        measured_frame = accepted and not np.array_equal(result.pose, prior)
+        state = pose if (config.lumen_carry or measured_frame) else prior_state
+        if config.tracker_pull > 0 and not anchored:
+            state = blend_toward(state, tracker[k], config.tracker_pull)
+        pose = state
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
+        if config.lumen_carry or measured_frame:
+            state = pose
         timings = {"read_s": t1 - t0, **result.timings, "register_s": t2 - t1, "gate_s": t3 - t2}
         records.append(TrackRecord(t=float(times[k]), prior=prior, registered=result.pose, pose=pose,
                                    confidence=conf, accepted=accepted, anchored=anchored, reason=reason,
