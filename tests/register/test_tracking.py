@@ -339,3 +339,36 @@ def test_the_default_loop_undoes_an_axial_step_the_verifier_does_not_see(small_c
     m = _AxialWithJudge(small_case, observes_axis=True)
     _, seen = _run(small_case, camera, m, n=3, config=cfg)
     assert np.allclose(seen[1].pose[:3, 3] - seen[1].prior[:3, 3], m.axes.tangent(seen[1].prior[:3, 3]))
+
+
+def test_tracker_pull_bounds_the_carried_correction(small_case, camera):
+    # a method that moves every prior by 0.5 mm: without the pull the corrections pile up (0.5 mm a
+    # frame); with a pull p towards the tracker the offset o_k = (1 - p)(o_{k-1} + s) settles at (1 - p) s / p
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=None, max_correction_mm=100.0)
+    E, free = _run(small_case, camera, _Shift(shift=0.5), n=14, config=TrackingConfig(**cfg))
+    assert np.isclose(free[-1].pose[0, 3] - E[-1][0, 3], 0.5 * 14)
+    E, pulled = _run(small_case, camera, _Shift(shift=0.5), n=14, config=TrackingConfig(tracker_pull=0.5, **cfg))
+    assert np.isclose(pulled[-1].pose[0, 3] - E[-1][0, 3], 0.5, atol=1e-3)
+    with pytest.raises(ValueError):
+        TrackingConfig(tracker_pull=1.5)
+
+
+def test_unmeasured_lumen_projections_are_not_carried(small_case, camera):
+    # the tracker swings out through the wall and back; a method that never moves the pose measures
+    # nothing. Carried (sessions 2-3), each projection becomes part of the correction and the pose ends
+    # away from the tracker; not carried, the output is the projected tracker pose and ends on it
+    b = max(small_case.tree.branches, key=lambda b: b.length)
+    i = len(b.points) // 2
+    side = np.cross(b.points[i + 1] - b.points[i - 1], [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    swing = np.concatenate([np.linspace(0, b.radius[i] + 2.0, 8), np.linspace(b.radius[i] + 2.0, 0, 8)])
+    E = np.stack([_pose([0, 0, 0], b.points[i] + s * side) for s in swing])
+    rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=0.5, max_correction_mm=100.0,
+               max_step_mm=100.0)
+    runs = {carry: track_frames(lambda k: rgb, np.arange(len(E)) / 10.0, E, small_case, camera, _Shift(0.0),
+                                "fake", TrackingConfig(lumen_carry=carry, **cfg)) for carry in (True, False)}
+    for recs in runs.values():  # the output is in the lumen either way
+        assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -0.5 + 0.05 for r in recs)
+    assert np.linalg.norm(runs[True][-1].pose[:3, 3] - E[-1][:3, 3]) > 0.5
+    assert np.allclose(runs[False][-1].pose, E[-1])
