@@ -103,6 +103,11 @@ VARIANTS: dict[str, tuple] = {
     "no-lumen-carry-pull-0.02": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.02}),
     "no-lumen-carry-pull-0.05": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.05}),
     "no-lumen-carry-pull-0.1": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.1}),
+    # session 4, second round: the same with the rotation held at the tracker's (`rotation_gate` inf)
+    "no-lumen-carry-pull-0.05-rot-tracker": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.05,
+                                                              "rotation_gate": float("inf")}),
+    "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.1,
+                                                             "rotation_gate": float("inf")}),
 }
 
 
