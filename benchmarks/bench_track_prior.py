@@ -43,7 +43,11 @@ def _refiner(**overrides):
     return factory
 
 
-SESSION2 = {"rotation_mean": None, "axial_gate": None}
+SESSION3 = {"lumen_carry": True, "tracker_pull": 0.0, "rotation_gate": None}
+"""The session-3 defaults of the session-4 settings: every variant measured before session 4 changed
+the defaults keeps them, so that its row reproduces."""
+
+SESSION2 = {"rotation_mean": None, "axial_gate": None, **SESSION3}
 """The session-2 defaults of the session-3 settings: every variant measured before session 3 changed
 the defaults keeps them, so that its row reproduces."""
 
@@ -93,21 +97,20 @@ VARIANTS: dict[str, tuple] = {
     "rot-mean-inf-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.0)),
     "rot-mean-inf-ax-gate-0.1": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.1)),
     "rot-mean-20-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=20, axial_gate=0.0)),  # = session 3's default
+    "session3": (DEFAULT_METHOD, SESSION3),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
-    "pull-0.02": (DEFAULT_METHOD, {"tracker_pull": 0.02}),
-    "pull-0.05": (DEFAULT_METHOD, {"tracker_pull": 0.05}),
-    "pull-0.1": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
+    "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),
+    "pull-0.05": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.05}),
+    "pull-0.1": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.1}),
     # session 4: the lumen projection not carried into the next prior (`lumen_carry`)
-    "no-lumen-carry": (DEFAULT_METHOD, {"lumen_carry": False}),
-    "no-lumen-carry-pull-0.02": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.02}),
-    "no-lumen-carry-pull-0.05": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.05}),
-    "no-lumen-carry-pull-0.1": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.1}),
+    "no-lumen-carry": (DEFAULT_METHOD, {**SESSION3, "lumen_carry": False}),
+    "no-lumen-carry-pull-0.02": (DEFAULT_METHOD, {**SESSION3, "lumen_carry": False, "tracker_pull": 0.02}),
+    "no-lumen-carry-pull-0.05": (DEFAULT_METHOD, {**SESSION3, "lumen_carry": False, "tracker_pull": 0.05}),
+    "no-lumen-carry-pull-0.1": (DEFAULT_METHOD, {**SESSION3, "lumen_carry": False, "tracker_pull": 0.1}),
     # session 4, second round: the same with the rotation held at the tracker's (`rotation_gate` inf)
-    "no-lumen-carry-pull-0.05-rot-tracker": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.05,
-                                                              "rotation_gate": float("inf")}),
-    "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"lumen_carry": False, "tracker_pull": 0.1,
-                                                             "rotation_gate": float("inf")}),
+    "no-lumen-carry-pull-0.05-rot-tracker": (DEFAULT_METHOD, {}),  # = session 4's default
+    "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
 }
 
 

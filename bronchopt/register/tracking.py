@@ -15,10 +15,13 @@ make the frame start from the tracker again. On an anchored frame the correction
 axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
 kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). On later frames the
 step along the axis is kept only where the verifier prefers it (`axial_gate`, `gate_correction`: the
-method's own verifier, `judge()`, scores the result with and without it). The rotation is the running
-mean of the frames' rotation measurements since the anchor (`rotation_mean`, `damp_rotation` by
-`1 / n`): the tracker's rotation error is mostly a fixed offset, which one frame's depth measures with
-more noise than the offset itself, and many frames measure well. Frames closer than `1 / register_hz`
+method's own verifier, `judge()`, scores the result with and without it). The rotation is the
+tracker's (`rotation_gate` inf): one frame's depth does not observe it, and the running mean of many
+frames' rotations (`rotation_mean`, for methods without a verifier) is only as good as their bias,
+which on a poor depth estimate is worse than the tracker. The loop carries the unprojected state
+(`lumen_carry` False: a frame that nothing measured keeps the offset from the tracker the last
+measurement set) and pulls it a little towards the tracker on every registered frame (`tracker_pull`),
+so that biased corrections cannot carry the trajectory far from the tracker. Frames closer than `1 / register_hz`
 to the last registered one keep their prior without being registered (throughput).
 
 Smoothing (`smoothing="blend"`, the default) pulls each accepted pose towards its prior on SE(3),
@@ -129,7 +132,7 @@ class TrackingConfig:
     axial gate gave a mean rotation error of 0.026 rad (tracker 0.037, session 2 0.039) at a mean ATE
     RMSE of 1.13 mm (session 2 1.17); no limit (a pure mean) 0.027 rad, 50 0.026. None: off (session 2:
     `rotation_gain`). A rejected result is no measurement."""
-    rotation_gate: float | None = None
+    rotation_gate: float | None = math.inf
     """the per-frame observability gate on the rotation (`gate_correction`): a result's rotation
     correction of the prior is kept only if undoing it (the result's camera centre with the prior's
     rotation) raises the verifier's score by more than this share of the result's own score (the
@@ -140,7 +143,13 @@ class TrackingConfig:
     it was right (right on 26-71 % of the frames whatever the threshold, and the sum of the
     improvements negative on four of five; `benchmarks/bench_track_observability.py`), and the gates
     at 0 / 0.5 / 1 left the rotation above the tracker's on two to five of five sequences; `inf`
-    equals the tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad)."""
+    equals the tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad). Session 4 made `inf` the
+    default: with a depth estimate as biased as on real anatomy (phantom sequences under
+    `benchmarks/noisy_depth.py`, SI 0.01) the running mean of the frames' rotations (`rotation_mean`)
+    ended 2-4x above the tracker's rotation error (0.075-0.148 rad against 0.027-0.045), as it did
+    on ATM_001 in session 3, and only the tracker's rotation was never worse than the tracker on all
+    15 selection cells (BENCHMARKS.md "Tracking, session 4"). `rotation_mean` then applies only to
+    methods without a verifier (`judge()`)."""
     axial_gate: float | None = 0.0
     """the same gate on the step along the airway's axis (the tangent of the centerline nearest the
     prior's camera centre) on non-anchored frames: the step is kept only if undoing it raises the score
@@ -149,11 +158,16 @@ class TrackingConfig:
     `judge()`, as `rotation_gate`; two poses more are scored per registered frame (~3-4 ms). On the
     five phantom sequences 0 lowered the mean ATE RMSE (with `rotation_mean` 20: 1.172 -> 1.132 mm, with
     `rotation_gain` 0.5: 1.168 -> 1.148); 0.1 and 0.25 were worse on three of five. None: off."""
-    tracker_pull: float = 0.0
+    tracker_pull: float = 0.05
     """on every registered frame the kept pose is pulled this share of the way towards the tracker's
     pose on SE(3) (`blend_toward`): a leak that bounds how far biased corrections can carry the
-    trajectory from the tracker (0: off). Session 4 (BENCHMARKS.md "Tracking, session 4")."""
-    lumen_carry: bool = True
+    trajectory from the tracker (0: off). Chosen in session 4 on five phantom sequences, each clean and
+    under a biased depth estimate (`benchmarks/noisy_depth.py`, SI 0.01 and 0.03), by "never worse
+    than the tracker on any of the 15, then the lowest mean ATE" (BENCHMARKS.md "Tracking, session
+    4"): 0.05 with `lumen_carry` False and the tracker's rotation, mean ATE RMSE 2.48 mm over the 15
+    (0.1: 2.59); at SI 0.01 it bounds the wrong corrections (ph100 s5: 3.23 -> 2.21 mm, max 8.84 ->
+    4.12), on clean sequences it costs 0.03 mm (mean 1.13 -> 1.17 mm with the tracker's rotation)."""
+    lumen_carry: bool = False
     """True (sessions 2-3): the pose moved into the lumen (`lumen_margin_mm`) is what the next frame's
     prior is composed from, so every projection of a frame that nothing measured becomes part of the
     correction and is carried on. False: the loop carries the unprojected state — a frame whose
@@ -161,7 +175,7 @@ class TrackingConfig:
     tracker that the last measurement set, and the lumen projection shapes only the output and the
     method's start. Session 4: with a poor depth estimate the projections alone carried a phantom
     trajectory from 4.4 to 9.5 mm off while the tracker was 2-3 mm off (BENCHMARKS.md "Tracking,
-    session 4")."""
+    session 4"); chosen with `tracker_pull` (see there)."""
     lumen_margin_mm: float | None = 1.0
     """keep the estimate in the lumen: a prior (carried or the tracker's) or a kept pose whose camera
     centre is not at least this far inside the wall (CT SDF <= -margin) is moved along the SDF's
