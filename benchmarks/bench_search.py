@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_search.py --bench DIR --part diagnose [--levels hard] [--pairs N]
     .venv/bin/python benchmarks/bench_search.py --bench DIR --part sweep --configs a,b [--depths oracle,estimate]
+    .venv/bin/python benchmarks/bench_search.py --bench DIR --part latency [--methods a,b] [--poses RUN.npz]
+    .venv/bin/python benchmarks/bench_search.py --bench DIR --part none --compare A.npz B.npz
 
 (diagnose) With the true depth, per pair of the chosen levels, follows the search of `diffrend-oracle`
     stage by stage and names the first stage that loses the truth:
@@ -13,6 +15,9 @@
       gate         the refiner's result is precise but the verifier keeps T_init
 (sweep) The share within 1 mm & 0.05 rad per level, mean errors and the share made worse than T_init
     (> 1 mm or > 0.05 rad) of `diffrend-best`/`diffrend-oracle` under named search settings (`CONFIGS`).
+(latency) Per-frame wall time and each stage's median of the registered methods, one torch thread;
+    `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
+    two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
 """
 
@@ -212,20 +217,51 @@ def stage_summary(walls: list, stages: dict) -> tuple[float, str]:
                           for k, v in stages.items())
 
 
-def latency(ds, pairs, names: list[str], lines: list[str]) -> None:
+def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = None) -> None:
     """Per-frame wall time (median, per-case setup and the first frame excluded) of the registered
-    methods `names`, one torch thread, with each stage's median and share of the median frame."""
+    methods `names`, one torch thread, with each stage's median and share of the median frame.
+    `poses`: also write every registered pose and confidence there (`.npz`, keys `NAME/pose`
+    (N, 4, 4), `NAME/confidence` (N,), `NAME/wall_s` (N - 1,)), to check that a pure-engineering
+    change left the decisions as they were (`--compare`)."""
     from bronchopt.register.base import make_method
 
+    out = {}
     for name in names:
         method = make_method(name)
-        walls, stages = [], {}
+        walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]
             frame = Frame(case.name, pair.frame_id, case.image(pair.frame_id))
-            time_frame(method, frame, case.anatomy(), pair.T_init, case.camera, walls, stages, keep=i > 0)
+            results.append(time_frame(method, frame, case.anatomy(), pair.T_init, case.camera, walls, stages,
+                                      keep=i > 0))
         med, st = stage_summary(walls, stages)
         lines.append(f"  {name:16s} median {1e3 * med:.0f} ms/frame, mean {1e3 * np.mean(walls):.0f}; stage medians: {st}")
+        print(lines[-1], flush=True)
+        out[f"{name}/pose"] = np.stack([r.pose for r in results])
+        out[f"{name}/confidence"] = np.array([r.confidence for r in results])
+        out[f"{name}/wall_s"] = np.array(walls)
+    if poses is not None:
+        poses.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(poses, **out)
+
+
+def compare_poses(a: Path, b: Path, ds, pairs, lines: list[str]) -> None:
+    """The largest difference between the poses of two `--poses` files of the same pairs, per method:
+    translation (mm) and rotation (rad), the confidences, and the pairs whose decision differs
+    (kept T_init in one run, moved in the other)."""
+    A, B = np.load(a), np.load(b)
+    T0 = np.stack([np.asarray(p.T_init, dtype=np.float64) for p in pairs])
+    for key in sorted(k for k in A.files if k.endswith("/pose") and k in B.files):
+        name = key[: -len("/pose")]
+        Pa, Pb = A[key], B[key]
+        dt = max(translation_error_mm(x, y) for x, y in zip(Pa, Pb))
+        dr = max(rotation_error_rad(x, y) for x, y in zip(Pa, Pb))
+        dc = float(np.nanmax(np.abs(A[f"{name}/confidence"] - B[f"{name}/confidence"]))) if len(Pa) else 0.0
+        kept_a = np.all(np.isclose(Pa, T0[: len(Pa)], atol=0, rtol=0), axis=(1, 2))
+        kept_b = np.all(np.isclose(Pb, T0[: len(Pb)], atol=0, rtol=0), axis=(1, 2))
+        lines.append(f"  {name:16s} {len(Pa)} pairs: max |dt| {dt:.2e} mm, max |dR| {dr:.2e} rad, max |dconf| "
+                     f"{dc:.2e}; T_init kept {int(kept_a.sum())} / {int(kept_b.sum())}, decisions differ on "
+                     f"{int((kept_a != kept_b).sum())}")
         print(lines[-1], flush=True)
 
 
@@ -239,6 +275,9 @@ def main() -> None:
     parser.add_argument("--methods", default="diffrend-best,bronchopt", help="(latency) methods")
     parser.add_argument("--depths", default="oracle,estimate")
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "search.txt")
+    parser.add_argument("--poses", type=Path, default=None, help="(latency) write the registered poses here (.npz)")
+    parser.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A", "B"),
+                        help="(compare) the largest pose differences between two --poses files")
     args = parser.parse_args()
     torch.set_num_threads(1)
     ds = load_dataset(args.bench)
@@ -252,7 +291,10 @@ def main() -> None:
         sweep(ds, pairs, args.configs.split(","), args.depths.split(","), lines)
     if "latency" in args.part:
         lines.append("(latency) 1 torch thread, estimated depth, per-case setup excluded")
-        latency(ds, pairs, args.methods.split(","), lines)
+        latency(ds, pairs, args.methods.split(","), lines, args.poses)
+    if args.compare:
+        lines.append(f"(compare) {args.compare[0]} vs {args.compare[1]}")
+        compare_poses(*args.compare, ds, pairs, lines)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     with open(args.output, "a") as f:
         f.write("\n".join(lines) + "\n\n")

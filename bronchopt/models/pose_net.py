@@ -53,6 +53,7 @@ __all__ = [
     "PoseNetConfig",
     "POSE_NET_PRESETS",
     "PoseNetOutput",
+    "FrameTokens",
     "PoseIterations",
     "PoseNet",
     "LoFTRLayer",
@@ -142,6 +143,22 @@ class PoseNetOutput:
 
     delta: torch.Tensor
     confidence: torch.Tensor
+
+
+@dataclass(frozen=True)
+class FrameTokens:
+    """What `PoseNet.frame_tokens` computes once per frame for every step of a loop.
+
+    Attributes:
+        pe: (h*w, dim) the sine position encoding of the feature grid.
+        x_I: (B, h*w, dim) the frame's tokens after the input projection, `pe` and the first fuser
+            layer's self-attention.
+        shape: the `(B, D, h, w)` shape of the `F_I` they came from.
+    """
+
+    pe: torch.Tensor
+    x_I: torch.Tensor
+    shape: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -294,28 +311,47 @@ class PoseNet(IterativeHead, nn.Module):
         """(2,) the current (s_t mm, s_r rad)."""
         return self.log_scale.exp()
 
-    def forward(self, F_I: torch.Tensor, F_d: torch.Tensor, valid: torch.Tensor | None = None) -> PoseNetOutput:
+    def frame_tokens(self, F_I: torch.Tensor) -> FrameTokens:
+        """The part of a step that depends on the frame alone, `F_I (B, D, h, w)`: the position
+        encoding and the frame's tokens after the first fuser layer's self-attention. A loop computes
+        it once and passes it to every step (`forward(..., frame=...)`), which then gives the same
+        update as without it, to the bit."""
+        if F_I.ndim != 4 or F_I.shape[1] != self.config.feature_dim:
+            raise ValueError(f"F_I must be (B, {self.config.feature_dim}, h, w), got {tuple(F_I.shape)}")
+        _, _, h, w = F_I.shape
+        pe = sine_position_encoding(h, w, self.config.dim, self.config.pe_max_frequency, F_I.dtype, F_I.device)
+        x_I = self.input_proj(F_I.flatten(2).transpose(1, 2)) + pe  # (B, hw, d)
+        first_self = self.fuser[0][0]
+        return FrameTokens(pe=pe, x_I=first_self(x_I, x_I), shape=tuple(F_I.shape))
+
+    def forward(self, F_I: torch.Tensor, F_d: torch.Tensor, valid: torch.Tensor | None = None,
+                frame: FrameTokens | None = None) -> PoseNetOutput:
         """One step's update from aligned feature maps.
 
         Args:
             F_I: (B, D, h, w) features of the RGB frame.
             F_d: (B, D, h, w) features of the rendered depth, warped into the current view.
             valid: (B, 1, h, w) bool where `F_d` is defined (`WarpResult.valid`); None: everywhere.
+            frame: `frame_tokens(F_I)` computed beforehand (a loop's steps share it); None: computed here.
         Returns:
             `PoseNetOutput` with delta (B, 6) `[v, omega]` (mm, rad) and confidence (B, 2).
         """
         if F_I.shape != F_d.shape or F_I.ndim != 4 or F_I.shape[1] != self.config.feature_dim:
             raise ValueError(f"F_I and F_d must both be (B, {self.config.feature_dim}, h, w), got "
                              f"{tuple(F_I.shape)} and {tuple(F_d.shape)}")
+        if frame is None:
+            frame = self.frame_tokens(F_I)
+        elif frame.shape != tuple(F_I.shape):
+            raise ValueError(f"frame tokens of a {frame.shape} feature map given with F_I {tuple(F_I.shape)}")
         B, _, h, w = F_I.shape
-        pe = sine_position_encoding(h, w, self.config.dim, self.config.pe_max_frequency, F_I.dtype, F_I.device)
-        x_I = self.input_proj(F_I.flatten(2).transpose(1, 2))  # (B, hw, d)
-        x_d = self.input_proj(F_d.flatten(2).transpose(1, 2))
+        pe = frame.pe
+        x_d = self.input_proj(F_d.flatten(2).transpose(1, 2))  # (B, hw, d)
         if valid is not None:
             x_d = torch.where(valid.reshape(B, h * w, 1), x_d, self.empty_token.to(x_d.dtype))
-        x_I, x_d = x_I + pe, x_d + pe
-        for self_layer, cross_layer in self.fuser:
-            x_I, x_d = self_layer(x_I, x_I), self_layer(x_d, x_d)
+        x_d = x_d + pe
+        for li, (self_layer, cross_layer) in enumerate(self.fuser):
+            # the first layer's self-attention of the frame's tokens is in `frame` (the same each step)
+            x_I, x_d = (frame.x_I if li == 0 else self_layer(x_I, x_I)), self_layer(x_d, x_d)
             x_I = cross_layer(x_I, x_d)
             x_d = cross_layer(x_d, x_I)
         desc = self.descriptor(torch.cat([x_I, x_d], dim=-1)) + pe
@@ -326,7 +362,6 @@ class PoseNet(IterativeHead, nn.Module):
         conf = torch.sigmoid(self.confidence_head(g))  # (B, 2)
         gain = (self.scales * conf).repeat_interleave(3, dim=-1)  # (B, 6): [t, t, t, r, r, r]
         return PoseNetOutput(delta=gain * raw, confidence=conf)
-
 
 
 class StepHead(Protocol):
@@ -392,6 +427,9 @@ def _loop(head: StepHead, F_I: torch.Tensor, T_init: torch.Tensor, camera: Camer
     poses, deltas, confs, fractions = [], [], [], []
     T_ref = depth = F_d = None
     eye = torch.eye(4, dtype=T.dtype, device=T.device)
+    # a head whose steps share work on the frame alone (`PoseNet.frame_tokens`) does it once
+    prepare = getattr(head, "frame_tokens", None)
+    shared = {"frame": prepare(F_I)} if prepare is not None and steps > 0 else {}
     for i in range(steps):
         T_cur = T.detach()
         if F_d is None or cfg.depth_source == "render":
@@ -401,7 +439,7 @@ def _loop(head: StepHead, F_I: torch.Tensor, T_init: torch.Tensor, camera: Camer
         T_ref_cur = eye if T_ref is T_cur else relative_pose(T_ref, T_cur)
         warp = warp_features(F_d, depth, T_ref_cur, camera, cfg.warp)
         F_w, valid = warp.features, warp.valid
-        out = head(F_I, F_w, valid)
+        out = head(F_I, F_w, valid, **shared)
         T = apply_update(T.detach(), out.delta)
         poses.append(T)
         deltas.append(out.delta)

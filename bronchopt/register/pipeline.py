@@ -169,7 +169,10 @@ class BronchOptPipeline:
         # every score is computed once: the refiner's own losses where they are the verifier's, and
         # each decision's scores carried to the next (`Verifier.decide(known=...)`)
         T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
-        scale = float("nan")  # the frame's score scale, from the first round's hypotheses
+        # The frame's score scale (`RefineResult.scale`, for `VerifierConfig.relative_gate`) is the
+        # median coarse score of the hypotheses, and only the first round scores hypotheses: it is set
+        # once, there, and every later round's decision and the final one use that same scale.
+        scale = float("nan")
         for k in range(cfg.rounds):
             steps = []
             if head:
@@ -186,7 +189,8 @@ class BronchOptPipeline:
                 with timer("refine_s"):
                     start = steps[-1] if steps else T  # candidates[len(steps)]
                     result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
-                    scale = result.scale if k == 0 else scale
+                if k == 0:  # later rounds have no hypotheses, hence no scale of their own (NaN)
+                    scale = result.scale
                 C, kn = parts.candidates(result)
                 if parts.scores_are_losses:
                     known[len(steps)] = result.losses[0]

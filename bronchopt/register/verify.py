@@ -149,6 +149,23 @@ class Verifier:
         self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
                                                prior_levels="all", max_rotation_rad=float("inf"),
                                                max_translation_mm=float("inf"))
+        # what is known of the last evidence scored (the same object): whether it has evidence, and
+        # its target at each (camera, size); a frame's decisions and scores share them
+        self._memo: dict = {}
+
+    def _memo_of(self, evidence: Evidence) -> dict:
+        if self._memo.get("evidence") is not evidence:
+            self._memo = {"evidence": evidence, "levels": {}}
+        return self._memo
+
+    def _level(self, evidence: Evidence, camera: Camera, size: int):
+        """The target of `evidence` at `size` px wide for `camera` (`refiner.target_level`), made once
+        per evidence and size."""
+        levels = self._memo_of(evidence)["levels"]
+        key = (camera, size)
+        if key not in levels:
+            levels[key] = target_level(evidence.depth, camera, size, evidence.mask)
+        return levels[key]
 
     def score(self, poses: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera,
               size: int | None = None) -> np.ndarray:
@@ -157,7 +174,7 @@ class Verifier:
         (the coarse scoring of hypotheses; decisions always use the verifier's size)."""
         T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
         T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-        level = target_level(evidence.depth, camera, self.size if size is None else size, evidence.mask)
+        level = self._level(evidence, camera, self.size if size is None else size)
         objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
         cost = objective.cost(T)
         if self.config.shading > 0 and evidence.rgb is not None:
@@ -185,7 +202,14 @@ class Verifier:
         return cfg.shading == 0 and cfg.prior_rot == 0 and cfg.prior_trans == 0 and self.size == self._refiner_size
 
     def has_evidence(self, evidence: Evidence) -> bool:
-        """False for a blank (uniform), black or saturated frame, or a depth with no known pixel."""
+        """False for a blank (uniform), black or saturated frame, or a depth with no known pixel
+        (checked once per evidence: a frame's decisions ask again)."""
+        memo = self._memo_of(evidence)
+        if "usable" not in memo:
+            memo["usable"] = self._usable(evidence)
+        return memo["usable"]
+
+    def _usable(self, evidence: Evidence) -> bool:
         d = np.asarray(evidence.depth, dtype=np.float64)
         if not (np.isfinite(d) & (d > 0)).any():
             return False
