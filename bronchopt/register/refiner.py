@@ -457,7 +457,7 @@ def lm_steps(objective: Objective, T: torch.Tensor, n_steps: int, record: Record
         record(T, ev.cost)
     lam = torch.full((T.shape[0],), cfg.lm_damping, dtype=torch.float64)
     active = torch.ones(T.shape[0], dtype=torch.bool)
-    for _ in range(n_steps):
+    for j in range(n_steps):
         idx = torch.nonzero(active).squeeze(1)
         if len(idx) == 0:
             break
@@ -465,14 +465,16 @@ def lm_steps(objective: Objective, T: torch.Tensor, n_steps: int, record: Record
         T_try = T[idx] @ se3_exp(xi)
         ok = torch.isfinite(T_try).flatten(1).all(1) & objective.in_trust_region(T_try)
         T_try = torch.where(ok[:, None, None], T_try, T[idx])
-        ev_try = objective.evaluate(T_try, with_model=True)
+        last = j == n_steps - 1  # no step follows: the trial's cost is all that is needed, not its model
+        ev_try = objective.evaluate(T_try, with_model=not last)
         better = ok & (ev_try.cost < ev.cost[idx])
         if better.any():
             record(T_try[better], ev_try.cost[better])
             kept = idx[better]
             T[kept] = T_try[better]
-            ev.cost[kept], ev.grad[kept], ev.hess[kept] = (
-                ev_try.cost[better], ev_try.grad[better], ev_try.hess[better])
+            ev.cost[kept] = ev_try.cost[better]
+            if not last:
+                ev.grad[kept], ev.hess[kept] = ev_try.grad[better], ev_try.hess[better]
         lam[idx] = torch.where(better, (lam[idx] / 3.0).clamp_min(1e-6), lam[idx] * 4.0)
         tiny = (xi[:, :3].norm(dim=1) < _CONVERGED) & (xi[:, 3:].norm(dim=1) < _CONVERGED)
         active[idx] = ~tiny & (lam[idx] < _MAX_DAMPING)
@@ -558,8 +560,9 @@ class Refiner:
         t_start = time.perf_counter()
         clock = CastClock()
         T0 = _as_pose(T_init)
-        objectives = [Objective(self.scene, cfg, target_level(target_depth, camera, size, mask), T0, self.prior_at(li),
-                                clock) for li, size in enumerate(cfg.sizes)]
+        levels = {size: target_level(target_depth, camera, size, mask) for size in set(cfg.sizes)}  # a size may repeat
+        objectives = [Objective(self.scene, cfg, levels[size], T0, self.prior_at(li), clock)
+                      for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
         T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
