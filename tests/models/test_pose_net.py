@@ -237,3 +237,34 @@ def test_position_encoding_and_loftr_layer():
     assert layer(x, src).shape == (2, 10, 32)
     with pytest.raises(ValueError):
         sine_position_encoding(4, 4, 30)
+
+
+def test_shared_frame_tokens_give_the_same_steps_to_the_bit(cpu_encoder):
+    # a loop computes the frame's part of a step once (`frame_tokens`); every step must be what it
+    # would be with each step computing it itself (a head without `frame_tokens` gets no sharing)
+    from bronchopt.images import depth_to_input, rgb_to_input
+    from bronchopt.models.pose_net import iterate_features
+
+    net = cpu_net().eval()
+    cam = DEFAULT_CAMERA.resized(128, 128)
+    T_true, T_init = tube_poses(2, seed=3)
+    with torch.no_grad():
+        F_I = cpu_encoder(rgb_to_input(depth_as_rgb(tube_depth(T_true, cam)))).features
+        depth = tube_depth(T_init, cam)
+        F_d = cpu_encoder(depth_to_input(depth)).features
+
+        class Plain:  # the same network without the shared tokens
+            config = net.config
+
+            def __call__(self, F_I, F_d, valid=None):
+                return net(F_I, F_d, valid)
+
+        shared = net.iterate_features(F_I, F_d, depth, T_init, cam, steps=3)
+        plain = iterate_features(Plain(), F_I, F_d, depth, T_init, cam, steps=3)
+        assert torch.equal(shared.poses, plain.poses) and torch.equal(shared.deltas, plain.deltas)
+        assert not torch.equal(shared.poses[0], shared.poses[2])  # the steps moved: the check has teeth
+        valid = torch.rand(2, 1, 16, 16, generator=torch.Generator().manual_seed(0)) > 0.3
+        one = net(F_I, F_d, valid, frame=net.frame_tokens(F_I))
+        assert torch.equal(one.delta, net(F_I, F_d, valid).delta)
+        with pytest.raises(ValueError, match="frame tokens"):
+            net(F_I[:1], F_d[:1], frame=net.frame_tokens(F_I))

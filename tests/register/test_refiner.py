@@ -240,3 +240,15 @@ def test_a_strong_prior_holds_the_pose_and_the_coarse_prior_leaves_the_final_lev
         RefinerConfig(prior_levels="final")
     with pytest.raises(ValueError):
         RefinerConfig(prior_rot=-1.0)
+
+
+def test_a_cost_without_the_lm_model_equals_the_cost_with_it(small_case, renderer, refiner, camera):
+    # LM evaluates each level's last trial without its model (only the cost decides there): that
+    # cost must be the one the model's evaluation gives, to the bit
+    T_gt = centerline_poses(small_case, n=1, seed=41)[0]
+    T = torch.from_numpy(np.stack([T_gt, T_gt @ se3_exp(torch.tensor([0.8, -0.5, 0.3, 0.05, -0.04, 0.1])).numpy()]))
+    for size, level in ((24, 0), (64, len(refiner.config.sizes) - 1)):
+        obj = refiner.objective(true_depth(renderer, T_gt, camera), camera, T[1], size=size, level_index=level)
+        with_model = obj.evaluate(T, with_model=True)
+        assert with_model.grad is not None
+        assert torch.equal(obj.evaluate(T, with_model=False).cost, with_model.cost)

@@ -152,3 +152,31 @@ def test_the_relative_gate_judges_the_best_candidate_against_the_frames_scale(sm
     assert ungated.decide(C, ev, camera, scale=1e-12).index == 1
     with pytest.raises(ValueError):
         VerifierConfig(relative_gate=0.0)
+
+
+def test_a_frames_evidence_check_and_targets_are_made_once_and_equal_fresh_ones(small_case, renderer, camera,
+                                                                              monkeypatch):
+    T_gt = centerline_poses(small_case, n=1, seed=36)[0]
+    d = true_depth(renderer, T_gt, camera)
+    C = np.concatenate([T_gt[None], _perturbed(T_gt, 5, seed=7)])
+    rng = np.random.default_rng(1)
+    ev = Evidence(d, C[1], rng.integers(40, 200, (camera.height, camera.width, 3), dtype=np.uint8))
+    verifier = Verifier(Refiner(renderer, small_case.sdf).scene)
+    checks, levels = [], []
+    real_usable = Verifier._usable
+    monkeypatch.setattr(Verifier, "_usable", lambda self, e: checks.append(e) or real_usable(self, e))
+    import bronchopt.register.verify as verify_module
+    real_level = verify_module.target_level
+    monkeypatch.setattr(verify_module, "target_level", lambda *a, **k: levels.append(a[2]) or real_level(*a, **k))
+    first = verifier.decide(C, ev, camera)
+    again = verifier.decide(C, ev, camera)
+    coarse = verifier.score(C, ev, camera, size=24)
+    assert verifier.has_evidence(ev) and len(checks) == 1 and levels == [verifier.size, 24]
+    np.testing.assert_array_equal(first.scores, again.scores)
+    # the same numbers as a fresh verifier's, and a new evidence (another frame) is checked anew
+    fresh = Verifier(verifier.scene)
+    np.testing.assert_array_equal(fresh.score(C, ev, camera), first.scores)
+    np.testing.assert_array_equal(fresh.score(C, ev, camera, size=24), coarse)
+    blank = Evidence(d, C[1], np.full((camera.height, camera.width, 3), 128, np.uint8))
+    assert not verifier.has_evidence(blank) and len(checks) == 2
+    assert verifier.decide(C, blank, camera).index == 0
