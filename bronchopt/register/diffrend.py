@@ -81,10 +81,10 @@ class DepthSource:
             self._estimator = load_depth_estimator()
             self._loaded_shipped = True
         rgb = rgb_to_tensor(frame.rgb)[None]
-        with torch.no_grad():
+        with torch.inference_mode():  # a few per cent faster than no_grad alone
             d = self._estimator(rgb)[0].to(torch.float32)
-        d = resize_map(d[None], (camera.height, camera.width))[0]
-        return d
+            d = resize_map(d[None], (camera.height, camera.width))[0]
+        return d.clone()  # a normal tensor again: a refiner with autograd steps (Adam) may use it
 
 
 @dataclass

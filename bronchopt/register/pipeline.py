@@ -158,7 +158,9 @@ class BronchOptPipeline:
         cam = camera.resized(self.size, self.size)
         head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
         if head:
-            with timer("encode_frame_s"):
+            # the networks' tensors never meet autograd (the steps leave as numpy copies): inference
+            # mode, a few per cent faster than no_grad alone
+            with timer("encode_frame_s"), torch.inference_mode():
                 F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
         with timer("depth_s"):
             evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
@@ -178,9 +180,9 @@ class BronchOptPipeline:
             if head:
                 with timer("render_s"):
                     d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
-                with timer("encode_depth_s"):
+                with timer("encode_depth_s"), torch.inference_mode():
                     F_d = self.encoder(depth_to_input(d_k)).features
-                with timer("pose_s"):
+                with timer("pose_s"), torch.inference_mode():
                     it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
                     steps = [p[0].numpy().copy() for p in it.poses]
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
