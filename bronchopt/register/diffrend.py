@@ -151,7 +151,10 @@ class CaseParts:
         starts, scale = self.starts(evidence, camera) if hypotheses else (None, float("nan"))
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
-        result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
+        # LM needs no autograd (analytic Jacobians), and the result leaves as numpy: inference mode,
+        # ~5-7 % faster than no_grad in its many small operations. Adam's steps need autograd.
+        with torch.inference_mode(self.refiner.config.optimizer == "lm"):
+            result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
         return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings}, scale=scale)
 
 

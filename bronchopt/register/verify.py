@@ -172,14 +172,17 @@ class Verifier:
         """(B,) float64 scores of `poses (B, 4, 4)` (or (4, 4)) T_world_cam for a frame of `camera`;
         lower is better, +inf where not finite. `size`: render width other than the verifier's own
         (the coarse scoring of hypotheses; decisions always use the verifier's size)."""
-        T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
-        T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-        level = self._level(evidence, camera, self.size if size is None else size)
-        objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
-        cost = objective.cost(T)
-        if self.config.shading > 0 and evidence.rgb is not None:
-            cost = cost + self.config.shading * self._shading(T, evidence.rgb, level)
-        return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
+        # no score ever needs autograd: inference mode, some 5 % faster than no_grad alone in the
+        # many small operations of a render-and-compare
+        with torch.inference_mode():
+            T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
+            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
+            level = self._level(evidence, camera, self.size if size is None else size)
+            objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
+            cost = objective.cost(T)
+            if self.config.shading > 0 and evidence.rgb is not None:
+                cost = cost + self.config.shading * self._shading(T, evidence.rgb, level)
+            return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
 
     def evidence(self, depth: np.ndarray | torch.Tensor, T_init: np.ndarray, frame) -> Evidence:
         """The evidence of `frame` (`register.base.Frame`) with its `depth (H, W)`: the field of view

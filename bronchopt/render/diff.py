@@ -68,15 +68,19 @@ class DepthRenderer:
         """(F + 1, 4) rows `[n, c]` of each face's plane `n . p = c` (world mm); row F is for misses."""
         key = (dtype, torch.device(device))
         if key not in self._planes:
-            self._planes[key] = self._planes64.to(dtype=dtype, device=key[1])
+            with torch.inference_mode(False):  # a normal tensor even when first asked in inference mode
+                self._planes[key] = self._planes64.to(dtype=dtype, device=key[1])
         return self._planes[key]
 
     def rays(self, camera: Camera, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """(1, H*W, 3) camera-frame ray directions with z = 1 (cached per camera, dtype, device)."""
         key = (camera, dtype, torch.device(device))
         if key not in self._rays:
-            rays = camera.ray_directions(dtype=torch.float64).reshape(1, -1, 3)
-            self._rays[key] = rays.to(dtype=dtype, device=key[2])
+            # a normal tensor even when first asked in inference mode (a registration method's scoring
+            # runs in it), so that a later call with autograd (the Adam refiner) can save it for backward
+            with torch.inference_mode(False):
+                rays = camera.ray_directions(dtype=torch.float64).reshape(1, -1, 3)
+                self._rays[key] = rays.to(dtype=dtype, device=key[2])
         return self._rays[key]
 
     def __call__(

@@ -198,3 +198,18 @@ def test_pose_gradient_matches_recast_finite_differences_on_the_atm_trachea(atm_
     mask = same & smooth_interior(base.depth[0], base.valid[0], rel=0.05)
     assert mask.sum() > 0.3 * mask.numel()
     assert_gradients_agree(fd, ad, mask)
+
+
+def test_caches_first_filled_in_inference_mode_serve_autograd_later():
+    # the registration methods score in inference mode; the rays and planes they cache there must
+    # still be normal tensors, or a later refiner step with autograd (Adam) could not save them
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=SPHERE_RADIUS)
+    mesh.invert()
+    renderer = DepthRenderer(mesh)
+    T = off_centre_pose()
+    with torch.inference_mode():
+        first = renderer(T, CAMERA).depth
+    xi = torch.zeros(6, dtype=F64, requires_grad=True)
+    depth = renderer(T @ se3_exp(xi), CAMERA).depth
+    depth.sum().backward()
+    assert torch.equal(depth.detach(), first) and xi.grad.abs().sum() > 0
