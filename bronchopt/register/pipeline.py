@@ -178,7 +178,7 @@ class BronchOptPipeline:
         for k in range(cfg.rounds):
             steps = []
             if head:
-                with timer("render_s"):
+                with timer("render_s"), torch.inference_mode():
                     d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
                 with timer("encode_depth_s"), torch.inference_mode():
                     F_d = self.encoder(depth_to_input(d_k)).features
