@@ -149,8 +149,9 @@ class Verifier:
         self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
                                                prior_levels="all", max_rotation_rad=float("inf"),
                                                max_translation_mm=float("inf"))
-        # what is known of the last evidence scored (the same object): whether it has evidence, and
-        # its target at each (camera, size); a frame's decisions and scores share them
+        # what is known of the last evidence scored (the same object, which is never changed in
+        # place): whether it has evidence, and its target at each (camera, size); a frame's decisions
+        # and scores share them
         self._memo: dict = {}
 
     def _memo_of(self, evidence: Evidence) -> dict:
