@@ -81,10 +81,10 @@ class DepthSource:
             self._estimator = load_depth_estimator()
             self._loaded_shipped = True
         rgb = rgb_to_tensor(frame.rgb)[None]
-        with torch.no_grad():
+        with torch.inference_mode():  # a few per cent faster than no_grad alone
             d = self._estimator(rgb)[0].to(torch.float32)
-        d = resize_map(d[None], (camera.height, camera.width))[0]
-        return d
+            d = resize_map(d[None], (camera.height, camera.width))[0]
+        return d.clone()  # a normal tensor again: a refiner with autograd steps (Adam) may use it
 
 
 @dataclass
@@ -151,7 +151,10 @@ class CaseParts:
         starts, scale = self.starts(evidence, camera) if hypotheses else (None, float("nan"))
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
-        result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
+        # LM needs no autograd (analytic Jacobians), and the result leaves as numpy: inference mode,
+        # ~5-7 % faster than no_grad in its many small operations. Adam's steps need autograd.
+        with torch.inference_mode(self.refiner.config.optimizer == "lm"):
+            result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
         return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings}, scale=scale)
 
 

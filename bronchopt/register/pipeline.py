@@ -158,7 +158,9 @@ class BronchOptPipeline:
         cam = camera.resized(self.size, self.size)
         head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
         if head:
-            with timer("encode_frame_s"):
+            # the networks' tensors never meet autograd (the steps leave as numpy copies): inference
+            # mode, a few per cent faster than no_grad alone
+            with timer("encode_frame_s"), torch.inference_mode():
                 F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
         with timer("depth_s"):
             evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
@@ -169,15 +171,18 @@ class BronchOptPipeline:
         # every score is computed once: the refiner's own losses where they are the verifier's, and
         # each decision's scores carried to the next (`Verifier.decide(known=...)`)
         T, s_T, s_init, trajectory = T_init, np.nan, np.nan, [T_init]
-        scale = float("nan")  # the frame's score scale, from the first round's hypotheses
+        # The frame's score scale (`RefineResult.scale`, for `VerifierConfig.relative_gate`) is the
+        # median coarse score of the hypotheses, and only the first round scores hypotheses: it is set
+        # once, there, and every later round's decision and the final one use that same scale.
+        scale = float("nan")
         for k in range(cfg.rounds):
             steps = []
             if head:
-                with timer("render_s"):
+                with timer("render_s"), torch.inference_mode():
                     d_k = parts.raycaster.cast(T, cam).depth.to(torch.float64)  # (1, S, S) mm, 0 = no surface
-                with timer("encode_depth_s"):
+                with timer("encode_depth_s"), torch.inference_mode():
                     F_d = self.encoder(depth_to_input(d_k)).features
-                with timer("pose_s"):
+                with timer("pose_s"), torch.inference_mode():
                     it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
                     steps = [p[0].numpy().copy() for p in it.poses]
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
@@ -186,7 +191,8 @@ class BronchOptPipeline:
                 with timer("refine_s"):
                     start = steps[-1] if steps else T  # candidates[len(steps)]
                     result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
-                    scale = result.scale if k == 0 else scale
+                if k == 0:  # later rounds have no hypotheses, hence no scale of their own (NaN)
+                    scale = result.scale
                 C, kn = parts.candidates(result)
                 if parts.scores_are_losses:
                     known[len(steps)] = result.losses[0]
