@@ -15,7 +15,9 @@
       gate         the refiner's result is precise but the verifier keeps T_init
 (sweep) The share within 1 mm & 0.05 rad per level, mean errors and the share made worse than T_init
     (> 1 mm or > 0.05 rad) of `diffrend-best`/`diffrend-oracle` under named search settings (`CONFIGS`).
-(latency) Per-frame wall time and each stage's median of the registered methods, one torch thread;
+(latency) Per-frame wall time and each stage's median of the registered methods, one torch thread
+    (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
+    estimate and the hypotheses, i.e. two cores);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -24,6 +26,7 @@ Raw lines are appended to benchmarks/results/search.txt.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import sys
 import time
 from collections import Counter
@@ -227,7 +230,12 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
 
     out = {}
     for name in names:
-        method = make_method(name)
+        base, _, extra = name.partition("+")
+        method = make_method(base)
+        if extra == "overlap":  # `PipelineConfig.overlap`: the evidence on a second thread (2 cores)
+            method.config = replace(method.config, overlap=True)
+        elif extra:
+            raise SystemExit(f"unknown method suffix +{extra} (known: +overlap)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

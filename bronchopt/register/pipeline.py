@@ -48,6 +48,7 @@ pay either (0.57, 0.61, 0.61 mm). The paper's loop (k = i = j = 3) is `PipelineC
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -65,7 +66,7 @@ from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
 from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
-from bronchopt.register.verify import VerifierConfig
+from bronchopt.register.verify import Evidence, VerifierConfig
 
 __all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "shipped_pipeline", "variant"]
 
@@ -85,6 +86,10 @@ class PipelineConfig:
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
+        overlap: run the frame's depth estimate and the first round's hypothesis scoring on a second
+            thread, beside the encoder and the first round's pose head (they do not depend on each
+            other): the same numbers, lower latency where a second core is free (a live system, one
+            frame at a time). Off by default, as `evaluate --workers N` already uses the cores.
     """
 
     rounds: int = 1
@@ -94,6 +99,7 @@ class PipelineConfig:
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
+    overlap: bool = False
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or (self.pose_steps is not None and self.pose_steps < 0):
@@ -133,6 +139,7 @@ class BronchOptPipeline:
         self.depth = DepthSource(config.depth, estimator)
         self._weights = list(weights or [])
         self._parts: dict[str, CaseParts] = {}
+        self._beside: ThreadPoolExecutor | None = None  # `PipelineConfig.overlap`
 
     def describe(self) -> dict:
         """Provenance: the resolved settings and the weight files used."""
@@ -157,14 +164,32 @@ class BronchOptPipeline:
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
         head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
+
+        def frame_evidence() -> tuple[Evidence, tuple[np.ndarray | None, float] | None, dict[str, float]]:
+            """The depth evidence and (with the refiner) the first round's hypotheses `(kept, scale)`:
+            what does not depend on the networks, on a second thread when `overlap`."""
+            with torch.no_grad():  # grad mode is per thread
+                t0 = time.perf_counter()
+                ev = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
+                t1 = time.perf_counter()
+                hyp = parts.starts(ev, camera) if cfg.refine and parts.verifier.has_evidence(ev) else None
+                return ev, hyp, {"depth_s": t1 - t0, "hypotheses_s": time.perf_counter() - t1}
+
+        pending = None
+        if cfg.overlap and head:
+            if self._beside is None:
+                self._beside = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bronchopt-evidence")
+            pending = self._beside.submit(frame_evidence)
+        else:
+            with timer("depth_s"):
+                evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
+            hyp = None
         if head:
             # the networks' tensors never meet autograd (the steps leave as numpy copies): inference
             # mode, a few per cent faster than no_grad alone
             with timer("encode_frame_s"), torch.inference_mode():
                 F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
-        with timer("depth_s"):
-            evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
-        if not parts.verifier.has_evidence(evidence):
+        if pending is None and not parts.verifier.has_evidence(evidence):
             return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
                                       confidence=0.0)
 
@@ -185,12 +210,21 @@ class BronchOptPipeline:
                 with timer("pose_s"), torch.inference_mode():
                     it = self.head.iterate_features(F_I, F_d, d_k, torch.from_numpy(T)[None], cam, steps=cfg.pose_steps)
                     steps = [p[0].numpy().copy() for p in it.poses]
+            if pending is not None:  # the second thread's evidence joins here (first round)
+                with timer("wait_s"):
+                    evidence, hyp, beside = pending.result()
+                pending = None
+                timer.seconds.update(beside)
+                if not parts.verifier.has_evidence(evidence):
+                    return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(),
+                                              timings=timer.seconds, confidence=0.0)
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:
                 with timer("refine_s"):
                     start = steps[-1] if steps else T  # candidates[len(steps)]
-                    result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0)
+                    result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0,
+                                          starts=hyp if k == 0 else None)
                 if k == 0:  # later rounds have no hypotheses, hence no scale of their own (NaN)
                     scale = result.scale
                 C, kn = parts.candidates(result)

@@ -136,3 +136,22 @@ def test_every_table_3_method_is_registered():
     assert {"bronchopt", "bronchopt-no-diffrend", "bronchopt-mlp-diffrend", "bronchopt-mlp", "bronchopt-untuned",
             "bronchopt-untuned-no-diffrend", "bronchopt-untuned-mlp-diffrend", "bronchopt-untuned-mlp",
             "offsetnet"} <= names
+
+
+def test_overlap_gives_the_same_registration_on_a_second_thread(bench):
+    # the depth estimate and the hypotheses beside the encoder and the head: the same poses to the bit
+    enc, head = _random("poseopt")
+    results = {}
+    for overlap in (False, True):
+        pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refiner=FAST_REFINER, overlap=overlap),
+                                 estimator=shading_depth)
+        results[overlap] = [pipe.register(f, c.anatomy(), p.T_init, c.camera) for f, c, p in _frames(bench)]
+    for a, b in zip(results[False], results[True]):
+        assert np.array_equal(a.pose, b.pose) and a.confidence == b.confidence
+        assert np.array_equal(a.trajectory, b.trajectory)
+    assert all("wait_s" in r.timings and r.timings["hypotheses_s"] > 0 for r in results[True])
+    # a blank frame keeps T_init with the overlap too
+    frame, case, pair = next(_frames(bench))
+    blank = Frame(case=frame.case, frame_id=frame.frame_id, rgb=np.zeros_like(frame.rgb))
+    res = pipe.register(blank, case.anatomy(), pair.T_init, case.camera)
+    assert np.array_equal(res.pose, pair.T_init) and res.confidence == 0.0
