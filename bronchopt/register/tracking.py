@@ -146,7 +146,7 @@ class TrackingConfig:
     equals the tracker's rotation (mean ATE 1.19 mm, rotation 0.037 rad). Session 4 made `inf` the
     default: with a depth estimate as biased as on real anatomy (phantom sequences under
     `benchmarks/noisy_depth.py`, SI 0.01) the running mean of the frames' rotations (`rotation_mean`)
-    ended 2-4x above the tracker's rotation error (0.075-0.148 rad against 0.027-0.045), as it did
+    ended 1.7-4x above the tracker's rotation error (0.075-0.148 rad against 0.027-0.045), as it did
     on ATM_001 in session 3, and only the tracker's rotation was never worse than the tracker on all
     15 selection cells (BENCHMARKS.md "Tracking, session 4"). `rotation_mean` then applies only to
     methods without a verifier (`judge()`)."""
