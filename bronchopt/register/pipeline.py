@@ -167,7 +167,7 @@ class BronchOptPipeline:
 
         def frame_evidence() -> tuple[Evidence, tuple[np.ndarray | None, float] | None, dict[str, float]]:
             """The depth evidence and (with the refiner) the first round's hypotheses `(kept, scale)`:
-            what does not depend on the networks, on a second thread when `overlap`."""
+            what does not depend on the networks; on a second thread when `overlap`, else first."""
             with torch.no_grad():  # grad mode is per thread
                 t0 = time.perf_counter()
                 ev = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
@@ -175,23 +175,25 @@ class BronchOptPipeline:
                 hyp = parts.starts(ev, camera) if cfg.refine and parts.verifier.has_evidence(ev) else None
                 return ev, hyp, {"depth_s": t1 - t0, "hypotheses_s": time.perf_counter() - t1}
 
+        def no_evidence() -> RegistrationResult:  # a blank frame, or a depth with no known pixel
+            return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
+                                      confidence=0.0)
+
         pending = None
         if cfg.overlap and head:
             if self._beside is None:
                 self._beside = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bronchopt-evidence")
             pending = self._beside.submit(frame_evidence)
         else:
-            with timer("depth_s"):
-                evidence = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
-            hyp = None
+            evidence, hyp, beside = frame_evidence()
+            timer.seconds.update(beside)
+            if not parts.verifier.has_evidence(evidence):
+                return no_evidence()
         if head:
             # the networks' tensors never meet autograd (the steps leave as numpy copies): inference
             # mode, a few per cent faster than no_grad alone
             with timer("encode_frame_s"), torch.inference_mode():
                 F_I = self.encoder(rgb_to_input(resize_rgb(rgb_to_tensor(frame.rgb)[None], self.size))).features
-        if pending is None and not parts.verifier.has_evidence(evidence):
-            return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(), timings=timer.seconds,
-                                      confidence=0.0)
 
         # every score is computed once: the refiner's own losses where they are the verifier's, and
         # each decision's scores carried to the next (`Verifier.decide(known=...)`)
@@ -216,8 +218,7 @@ class BronchOptPipeline:
                 pending = None
                 timer.seconds.update(beside)
                 if not parts.verifier.has_evidence(evidence):
-                    return RegistrationResult(pose=T_init.copy(), trajectory=T_init[None].copy(),
-                                              timings=timer.seconds, confidence=0.0)
+                    return no_evidence()
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:
