@@ -294,24 +294,28 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     noise); else T_prior's rotation is taken. Then the step along the unit `axis (3,)` is kept if the
     pose so far scores more than `axial_gate * s` below the same pose with T_prior's position along the
     axis; else that part is undone (`damp_axial` with gain 0). A gate that is None (or an axis that is
-    None) keeps its part; `inf` never keeps it. One batch of at most four poses is scored (three with
-    the rotation gate at inf, two with one gate).
+    None) keeps its part; `inf` never keeps it, unscored: the rotation is T_prior's and the axial gate
+    judges that pose, its score the noise scale. One batch of at most four poses is scored (two with
+    one gate).
     Returns the gated pose and whether the rotation and the axial step were kept."""
     T_reg, T_prior = np.asarray(T_reg, dtype=np.float64), np.asarray(T_prior, dtype=np.float64)
     if axis is None:
         axial_gate = None
+    # a rotation gate at inf never keeps the rotation: T_prior's is taken without scoring, and the
+    # axial gate judges (and takes its noise scale from) that pose
+    forced = rotation_gate == math.inf
+    if forced:
+        T_reg = T_reg.copy()
+        T_reg[:3, :3] = T_prior[:3, :3]
+        rotation_gate = None
     C = [T_reg]
     if rotation_gate is not None:
         rot_kept = T_reg.copy()
         rot_kept[:3, :3] = T_prior[:3, :3]
         C.append(rot_kept)
     n = len(C)
-    # the axial twin of each pose the axial gate may judge; a rotation gate at inf never keeps T_reg's
-    # rotation, so T_reg (scored only as the noise scale) needs no twin
-    judged = [1] if rotation_gate == math.inf else list(range(n))
-    twin = {j: n + t for t, j in enumerate(judged)}
     if axial_gate is not None:
-        C += [damp_axial(C[j], T_prior, axis, 0.0) for j in judged]
+        C += [damp_axial(T, T_prior, axis, 0.0) for T in C]
     finite = [g for g in (rotation_gate, axial_gate) if g is not None and math.isfinite(g)]
     s = np.asarray(judge(np.stack(C)), dtype=np.float64) if finite else np.full(len(C), np.nan)
     noise = float(s[0])
@@ -325,9 +329,9 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
 
     keep_rot = observed(rotation_gate, s[0], s[1]) if n == 2 else True
     i = 0 if keep_rot else 1
-    keep_ax = observed(axial_gate, s[i], s[twin[i]]) if axial_gate is not None else True
-    pose = C[i] if keep_ax else C[twin[i]]
-    return pose.copy(), keep_rot, keep_ax
+    keep_ax = observed(axial_gate, s[i], s[n + i]) if axial_gate is not None else True
+    pose = C[i] if keep_ax else C[n + i]
+    return pose.copy(), keep_rot and not forced, keep_ax
 
 
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
