@@ -54,6 +54,7 @@ __all__ = [
     "kitaoka_angles",
     "centerline_path_for",
     "check_phantom_out",
+    "ct_resample",
 ]
 
 
@@ -609,6 +610,43 @@ def generate_phantom(seed: int, config: PhantomConfig = PhantomConfig()) -> Phan
         branches=[Branch(b.id, b.parent, b.generation, b.points, b.radius) for b in grown],
     )
     return Phantom(mask=mask, affine=affine, tree=tree, config=config, seed=int(seed))
+
+
+def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Phantom:
+    """The phantom as a CT at another voxel size (mm per array axis, e.g. anisotropic) would segment it.
+
+    Each voxel of the coarser grid is airway when the share of the fine mask inside it (a box the size
+    of the new voxel: the partial-volume effect) is at least one half. The grid keeps the phantom's
+    corner voxel centre and axis directions; the ground-truth tree is unchanged (world mm). Real
+    segmentations at 0.6-1 mm carry the staircase and facets this produces, which the 0.5 mm phantoms
+    lack (BENCHMARKS.md, "Session 5: depth on coarse voxels").
+
+    Raises:
+        InputError: a spacing that is not three sizes within `limits.SPACING_MM`, or finer than the
+            phantom's own voxels.
+    """
+    from scipy import ndimage
+
+    sp = np.asarray(spacing_mm, dtype=np.float64)
+    fine = np.abs(np.diag(phantom.affine)[:3])
+    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp < SPACING_MM[0]) or np.any(sp > SPACING_MM[1]):
+        raise InputError(f"The CT spacing must be three voxel sizes of {SPACING_MM[0]}-{SPACING_MM[1]} mm, "
+                         f"got {spacing_mm!r}.")
+    if np.any(sp < fine - 1e-9):
+        raise InputError(f"The CT spacing {tuple(sp)} mm is finer than the phantom's voxels {tuple(fine)} mm.")
+    step = sp / fine                                      # coarse voxel in fine voxels, per axis
+    box = np.maximum(np.round(step), 1).astype(int)
+    share = ndimage.uniform_filter(phantom.mask.astype(np.float32), size=box, mode="constant")
+    shape = np.floor((np.array(phantom.mask.shape) - 1) / step).astype(int) + 1
+    check_grid(tuple(int(v) for v in shape), list(sp), "the resampled phantom", "use a coarser voxel size")
+    # an even box is centred half a voxel before its index: sample half a voxel on
+    grid = np.meshgrid(*[np.arange(n) * st + 0.5 * (b % 2 == 0) for n, st, b in zip(shape, step, box)],
+                       indexing="ij", sparse=True)
+    coords = np.stack(np.broadcast_arrays(*grid)).reshape(3, -1)
+    mask = ndimage.map_coordinates(share, coords, order=1, mode="constant").reshape(shape) >= 0.5
+    affine = phantom.affine.copy()
+    affine[:3, :3] = phantom.affine[:3, :3] @ np.diag(step)
+    return Phantom(mask=mask, affine=affine, tree=phantom.tree, config=phantom.config, seed=phantom.seed)
 
 
 def check_phantom_out(out_path: str | Path) -> Path:
