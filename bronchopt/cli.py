@@ -11,13 +11,18 @@ from bronchopt.errors import InputError
 
 
 def _cmd_phantom(args: argparse.Namespace) -> None:
-    from bronchopt.anatomy.phantom import PhantomConfig, check_phantom_out, generate_phantom, write_phantom
+    from bronchopt.anatomy.phantom import (PhantomConfig, check_phantom_out, ct_resample, generate_phantom,
+                                           write_phantom)
 
     check_phantom_out(args.out)
     config = PhantomConfig(voxel_size_mm=args.voxel_size, generations=args.generations)
     phantom = generate_phantom(args.seed, config)
+    voxels = f"{args.voxel_size} mm"
+    if args.ct_spacing is not None:
+        phantom = ct_resample(phantom, tuple(args.ct_spacing))
+        voxels = " x ".join(f"{v:g}" for v in args.ct_spacing) + " mm (CT-resampled)"
     nifti, centerline = write_phantom(phantom, args.out)
-    print(f"phantom seed {args.seed}: {phantom.mask.shape} voxels at {args.voxel_size} mm, "
+    print(f"phantom seed {args.seed}: {phantom.mask.shape} voxels at {voxels}, "
           f"{len(phantom.tree.branches)} branches -> {nifti} (ground truth: {centerline})")
 
 
@@ -99,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output .nii.gz path")
     p.add_argument("--voxel-size", type=float, default=0.5, help="voxel size in mm, 0.05-5 (default 0.5)")
     p.add_argument("--generations", type=int, default=6, help="airway generations below the trachea (default 6)")
+    p.add_argument("--ct-spacing", type=float, nargs=3, metavar=("SX", "SY", "SZ"),
+                   help="resample the mask as a CT of these voxel sizes (mm per axis, at least --voxel-size) "
+                        "would segment it: the staircase and facets of real segmentations")
     p.set_defaults(func=_cmd_phantom)
 
     p = sub.add_parser("prepare", help="airway segmentation -> mesh, centerline, SDF (a case folder)")

@@ -55,6 +55,7 @@ __all__ = [
     "centerline_path_for",
     "check_phantom_out",
     "ct_resample",
+    "ct_spacing_for",
 ]
 
 
@@ -610,6 +611,16 @@ def generate_phantom(seed: int, config: PhantomConfig = PhantomConfig()) -> Phan
         branches=[Branch(b.id, b.parent, b.generation, b.points, b.radius) for b in grown],
     )
     return Phantom(mask=mask, affine=affine, tree=tree, config=config, seed=int(seed))
+
+
+def ct_spacing_for(seed: int) -> tuple[float, float, float]:
+    """A clinical CT voxel size (mm per array axis) drawn from `seed`: two equal in-plane axes from
+    U(0.6, 0.95) mm and the slice axis from U(0.5, 1.0) mm, on an array axis drawn too (real headers
+    put it anywhere). Deterministic per seed; the training phantoms' coarse copies use it."""
+    rng = np.random.default_rng([int(seed), 5])
+    spacing = [float(rng.uniform(0.6, 0.95))] * 3
+    spacing[int(rng.integers(3))] = float(rng.uniform(0.5, 1.0))
+    return tuple(round(v, 3) for v in spacing)
 
 
 def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Phantom:

@@ -3,6 +3,9 @@
     RUN/phantoms/pS.nii.gz   bronchopt phantom --seed S              (S: the preset's seeds)
     RUN/cases/pS/            bronchopt prepare
     RUN/data/pS/             bronchopt make-dataset --mode train --seed S --appearance-seed S
+    RUN/cases/pSct/, RUN/data/pSct/
+                             the same phantom resampled as a CT of coarser voxels (`ct_resample` at
+                             `ct_spacing_for(S)`), for the depth network only (preset `ct_pairs`)
     RUN/runs/depth/          bronchopt train depth        -> depth_net.pt
     RUN/runs/encoder/        bronchopt train encoder      -> encoder.pt (InfoNCE fine-tuning)
     RUN/encoder_untuned.pt   the same encoder at its seeded initialisation (the "untuned" ablation)
@@ -85,6 +88,10 @@ class TrainAllPreset:
         max_pose_pairs_per_case: pairs per case the pose heads train on (0: all).
         still_share: share of those pairs added again as "still" copies started at (or a tiny
             perturbation from) the true pose (`PoseTaskConfig.still_share`).
+        ct_pairs: train-mode pairs of each phantom's coarse-voxel copy (`pSct`, the validation phantom's
+            copy gets `val_pairs`), which the depth network trains (and validates) on beside the
+            phantoms themselves; 0: none. Real segmentations have 0.6-1 mm voxels, whose staircase and
+            facets the 0.5 mm phantoms lack (BENCHMARKS.md, "Session 5: depth on coarse voxels").
     """
 
     seeds: tuple[int, ...] = (100, 101, 102, 103, 104, 105, 106, 107)
@@ -95,13 +102,14 @@ class TrainAllPreset:
     size: int = 128
     encoder_preset: str = "cpu"
     pose_preset: str = "cpu"
-    epochs: dict = field(default_factory=lambda: {"depth": 6, "encoder": 2, "offsetnet": 8, "pose": 4, "mlp": 6})
+    epochs: dict = field(default_factory=lambda: {"depth": 4, "encoder": 2, "offsetnet": 8, "pose": 4, "mlp": 6})
     lr: dict = field(default_factory=lambda: {"depth": 1e-3, "encoder": 3e-4, "offsetnet": 1e-3, "pose": 3e-4,
                                               "mlp": 3e-4})
     batch: dict = field(default_factory=lambda: {"depth": 16, "encoder": 32, "offsetnet": 32, "pose": 16,
                                                  "mlp": 32})
     max_pose_pairs_per_case: int = 500
     still_share: float = 0.2
+    ct_pairs: int = 500
 
 
 TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
@@ -109,7 +117,7 @@ TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
     "tiny": TrainAllPreset(seeds=(0, 1), generations=3, pairs=24, val_pairs=8, image_size=64, size=32,
                            epochs={"depth": 1, "encoder": 1, "offsetnet": 1, "pose": 1, "mlp": 1},
                            batch={"depth": 8, "encoder": 8, "offsetnet": 8, "pose": 8, "mlp": 8},
-                           max_pose_pairs_per_case=0, still_share=0.25),
+                           max_pose_pairs_per_case=0, still_share=0.25, ct_pairs=8),
     "paper": TrainAllPreset(size=224, encoder_preset="vits16", pose_preset="paper",
                             epochs={"depth": 20, "encoder": 300, "offsetnet": 50, "pose": 50, "mlp": 50},
                             lr={"depth": 1e-3, "encoder": 1e-4, "offsetnet": 1e-3, "pose": 1e-4, "mlp": 1e-4},
@@ -144,7 +152,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     `stages` the names (of `STAGES`) to run, None = all.
     Returns train_all.json's content. Raises InputError on bad settings.
     """
-    from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, write_phantom
+    from bronchopt.anatomy.phantom import PhantomConfig, ct_resample, ct_spacing_for, generate_phantom, write_phantom
     from bronchopt.case import prepare_case
     from bronchopt.dataset.writer import make_dataset
     from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
@@ -179,20 +187,27 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     # 1. phantoms, cases, datasets (rank 0; the others wait for them)
     t0 = time.perf_counter()
     data = [out / "data" / f"p{seed}" for seed in preset.seeds]
+    ct_data = [out / "data" / f"p{seed}ct" for seed in preset.seeds] if preset.ct_pairs else []
 
     def build_data() -> None:
-        for i, (seed, ds) in enumerate(zip(preset.seeds, data)):
-            case = out / "cases" / f"p{seed}"
-            if not (case / "case.json").is_file():
-                log(f"[train all] phantom {seed}: generate and prepare")
-                nifti, _ = write_phantom(generate_phantom(seed, phantom_config), out / "phantoms" / f"p{seed}.nii.gz")
-                prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
-            if not (ds / "dataset.json").is_file():
-                log(f"[train all] phantom {seed}: train-mode dataset")
-                last = i == len(preset.seeds) - 1
-                make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
-                             pairs_per_case=preset.val_pairs if last else preset.pairs, workers=workers,
-                             resume=ds.exists(), progress=progress, look=appearance)
+        for i, seed in enumerate(preset.seeds):
+            last = i == len(preset.seeds) - 1
+            for name, pairs in ((f"p{seed}", preset.pairs), (f"p{seed}ct", preset.ct_pairs)):
+                if not pairs:
+                    continue
+                case, ds = out / "cases" / name, out / "data" / name
+                if not (case / "case.json").is_file():
+                    log(f"[train all] phantom {name}: generate and prepare")
+                    phantom = generate_phantom(seed, phantom_config)
+                    if name.endswith("ct"):
+                        phantom = ct_resample(phantom, ct_spacing_for(seed))
+                    nifti, _ = write_phantom(phantom, out / "phantoms" / f"{name}.nii.gz")
+                    prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
+                if not (ds / "dataset.json").is_file():
+                    log(f"[train all] phantom {name}: train-mode dataset")
+                    make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
+                                 pairs_per_case=preset.val_pairs if last else pairs, workers=workers,
+                                 resume=ds.exists(), progress=progress, look=appearance)
 
     if selected is None or "data" in selected:
         on_main(build_data)
@@ -200,6 +215,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     else:
         log("[train all] data: not in --stages, not run")
     train_data, val_data = data[:-1], data[-1:]
+    depth_train, depth_val = train_data + ct_data[:-1], val_data + ct_data[-1:]
 
     def cfg(task: str, **kw) -> TrainConfig:
         return TrainConfig(epochs=preset.epochs[task], batch_size=preset.batch[task], lr=preset.lr[task],
@@ -214,7 +230,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     enc_config = EncoderConfig.preset(preset.encoder_preset)
     # 2. depth network
     stage("depth", runs / "depth" / "depth_net.pt",
-           lambda: train_depth(train_data, runs / "depth", val=val_data, train_config=cfg("depth"),
+           lambda: train_depth(depth_train, runs / "depth", val=depth_val, train_config=cfg("depth"),
                                task_config=DepthTaskConfig(net=replace(DepthTaskConfig().net, size=preset.size)),
                                resume=(runs / "depth" / "checkpoint.pt").is_file(), progress=progress))
     # 3. encoder (InfoNCE), and its untuned twin

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bronchopt.anatomy.io import load_airway, world_to_voxel
-from bronchopt.anatomy.phantom import PhantomConfig, generate_phantom, kitaoka_angles, write_phantom
+from bronchopt.anatomy.phantom import PhantomConfig, ct_resample, generate_phantom, kitaoka_angles, write_phantom
 from bronchopt.anatomy.tree import AirwayTree
 from bronchopt.anatomy.tree_compare import compare_trees
 from bronchopt.case import prepare_case
@@ -168,3 +168,46 @@ def test_prepare_recovers_the_ground_truth_centerline(tmp_path, phantoms):
     assert result.missing(max_generation=4) == []
     found, total = result.found_by_generation[4]
     assert total == 16 and found == 16
+
+
+def test_ct_resample_keeps_the_anatomy_on_coarser_anisotropic_voxels(phantoms):
+    p = phantoms[2]
+    ct = ct_resample(p, (0.5, 0.8, 1.0))
+    np.testing.assert_allclose(np.diag(ct.affine)[:3], [0.5, 0.8, 1.0])
+    np.testing.assert_allclose(ct.affine[:3, 3], p.affine[:3, 3])        # the corner voxel centre stays
+    np.testing.assert_array_equal(ct.mask.shape, np.floor((np.array(p.mask.shape) - 1) * 0.5 / [0.5, 0.8, 1.0]) + 1)
+    assert ct.tree is p.tree
+    # the airway volume is kept to a few per cent (partial volume at one half), and the lumen around the
+    # trachea's centre is still airway
+    volume = lambda q: q.mask.sum() * np.prod(np.diag(q.affine)[:3])  # noqa: E731
+    assert abs(volume(ct) / volume(p) - 1.0) < 0.05
+    trachea = p.tree.by_id()[p.tree.root]
+    ijk = np.round(world_to_voxel(ct.affine, trachea.points[5:-5])).astype(int)
+    assert ct.mask[tuple(ijk.T)].all()
+    # the same spacing is the same mask; a finer or a bad spacing is refused
+    same = ct_resample(p, (0.5, 0.5, 0.5))
+    assert (same.mask == p.mask).mean() > 0.999
+    for bad in ((0.3, 0.5, 0.5), (0.5, 0.5), (0.5, float("nan"), 0.5), (0.5, 0.5, 9.0)):
+        with pytest.raises(InputError):
+            ct_resample(p, bad)
+
+
+def test_phantom_cli_writes_a_ct_resampled_mask(tmp_path):
+    from bronchopt.cli import main
+
+    out = tmp_path / "ct.nii.gz"
+    main(["phantom", "--seed", "3", "--generations", "3", "--out", str(out), "--ct-spacing", "0.6", "0.9", "0.9"])
+    np.testing.assert_allclose(load_airway(out).spacing, [0.6, 0.9, 0.9], atol=1e-6)
+
+
+def test_ct_spacing_for_is_a_clinical_voxel_size_fixed_by_the_seed():
+    from bronchopt.anatomy.phantom import ct_spacing_for
+
+    spacings = [ct_spacing_for(s) for s in range(40)]
+    assert spacings == [ct_spacing_for(s) for s in range(40)]
+    for sp in spacings:
+        values = sorted(sp)
+        pair = [v for v in sp if sp.count(v) >= 2]              # the two equal in-plane axes
+        assert len(pair) >= 2 and 0.6 <= pair[0] <= 0.95
+        assert all(0.5 <= v <= 1.0 for v in values)
+    assert len(set(spacings)) == 40 and len({sp.index(min(sp, key=lambda v: sp.count(v))) for sp in spacings}) == 3
