@@ -98,6 +98,10 @@ VARIANTS: dict[str, tuple] = {
     "rot-mean-inf-ax-gate-0.1": (DEFAULT_METHOD, _s2(rotation_mean=10 ** 9, axial_gate=0.1)),
     "rot-mean-20-ax-gate-0": (DEFAULT_METHOD, _s2(rotation_mean=20, axial_gate=0.0)),  # = session 3's default
     "session3": (DEFAULT_METHOD, SESSION3),
+    # session 5: the axial gate on the session-4 defaults, re-chosen with the coarse-voxel depth network
+    "s5-ax-gate-0.1": (DEFAULT_METHOD, {"axial_gate": 0.1}),
+    "s5-ax-gate-0.25": (DEFAULT_METHOD, {"axial_gate": 0.25}),
+    "s5-ax-gate-inf": (DEFAULT_METHOD, {"axial_gate": float("inf")}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),
