@@ -125,11 +125,12 @@ def _parse_sequence(spec: str) -> tuple[str, int, float, float]:
 
 
 def run_variant(seq, case, method_name, overrides: dict, depth_noise: float = 0.0,
-                noise_seed: int = 0, depth_net: Path | None = None) -> tuple[list, float]:
+                noise_seed: int = 0, depth_net: Path | None = None, noise_grid: int = 6) -> tuple[list, float]:
     """`method_name`: a registered method, or a factory of one (a `track_refiner` variant).
     `depth_noise` > 0: the method's depth estimate is made poorer by `noisy_depth.NoisyDepth` (SI of the
     added log-depth noise, seeded by `noise_seed`), a stress condition of session 4. `depth_net`: another
-    `depth_net.pt` in place of the shipped one (session 5)."""
+    `depth_net.pt` in place of the shipped one (session 5); `noise_grid` the noise field's resolution (2: a
+    ramp across the image, the shape of the worst ATM_001 depth errors, session 5)."""
     method = method_name() if callable(method_name) else make_method(method_name)
     if depth_noise > 0 or depth_net is not None:
         from bronchopt.models.depth_net import load_depth_estimator
@@ -137,7 +138,8 @@ def run_variant(seq, case, method_name, overrides: dict, depth_noise: float = 0.
         from noisy_depth import NoisyDepth
 
         est = load_depth_estimator(depth_net)
-        method.depth = DepthSource("estimate", NoisyDepth(est, depth_noise, noise_seed) if depth_noise > 0 else est)
+        method.depth = DepthSource("estimate", NoisyDepth(est, depth_noise, noise_seed, grid=noise_grid) if depth_noise > 0
+                                    else est)
     method_name = getattr(method_name, "__name__", method_name)
     t0 = time.perf_counter()
     records = track_frames(seq.rgb, seq.times, seq.tracker, case, seq.camera, method, method_name,
@@ -168,6 +170,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--depth-noise", type=float, nargs="+", default=[0.0],
                     help="stress conditions: SI of the log-depth noise added to the estimate (0: clean)")
+    ap.add_argument("--noise-grid", type=int, default=6,
+                    help="resolution of the depth-noise field (default 6; 2: a ramp across the image)")
     ap.add_argument("--depth-net", type=Path, nargs="+", default=[None], metavar="FILE",
                     help="depth_net.pt file(s) to track with, each a row (default: the shipped one)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/track_prior.txt"))
@@ -189,11 +193,12 @@ def main() -> None:
             for noise in args.depth_noise:
                 for name in args.variants:
                     method_name, overrides = VARIANTS[name]
-                    records, _ = run_variant(seq, case, method_name, overrides, noise, seed, net)
-                    tag = (f"{name}" + (f"__noise{noise:g}" if noise > 0 else "")
+                    records, _ = run_variant(seq, case, method_name, overrides, noise, seed, net, args.noise_grid)
+                    grid = f"g{args.noise_grid}" if args.noise_grid != 6 else ""
+                    tag = (f"{name}" + (f"__noise{noise:g}{grid}" if noise > 0 else "")
                            + (f"__{net.stem}" if net is not None else ""))
                     np.save(seq_dir.parent / f"{seq_dir.name}__{tag}.npy", np.stack([r.pose for r in records]))
-                    lines.append(row(f"{name_seq} / {name}" + (f" / depth noise SI {noise:g}" if noise > 0 else "")
+                    lines.append(row(f"{name_seq} / {name}" + (f" / depth noise SI {noise:g}{grid}" if noise > 0 else "")
                                      + (f" / {net.stem}" if net is not None else ""), seq, case, records))
                     print(lines[-1], flush=True)
     write_results("\n".join(lines) + "\n", args.out)
