@@ -192,16 +192,17 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     def build_data() -> None:
         for i, seed in enumerate(preset.seeds):
             last = i == len(preset.seeds) - 1
-            for name, pairs in ((f"p{seed}", preset.pairs), (f"p{seed}ct", preset.ct_pairs)):
+            phantom = None  # generated once per seed, for the phantom and its coarse copy
+            for name, pairs, spacing in ((f"p{seed}", preset.pairs, None),
+                                         (f"p{seed}ct", preset.ct_pairs, ct_spacing_for(seed))):
                 if not pairs:
                     continue
                 case, ds = out / "cases" / name, out / "data" / name
                 if not (case / "case.json").is_file():
                     log(f"[train all] phantom {name}: generate and prepare")
-                    phantom = generate_phantom(seed, phantom_config)
-                    if name.endswith("ct"):
-                        phantom = ct_resample(phantom, ct_spacing_for(seed))
-                    nifti, _ = write_phantom(phantom, out / "phantoms" / f"{name}.nii.gz")
+                    phantom = phantom or generate_phantom(seed, phantom_config)
+                    nifti, _ = write_phantom(phantom if spacing is None else ct_resample(phantom, spacing),
+                                             out / "phantoms" / f"{name}.nii.gz")
                     prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
                 if not (ds / "dataset.json").is_file():
                     log(f"[train all] phantom {name}: train-mode dataset")

@@ -205,9 +205,10 @@ def test_ct_spacing_for_is_a_clinical_voxel_size_fixed_by_the_seed():
 
     spacings = [ct_spacing_for(s) for s in range(40)]
     assert spacings == [ct_spacing_for(s) for s in range(40)]
+    slice_axes = set()
     for sp in spacings:
-        values = sorted(sp)
-        pair = [v for v in sp if sp.count(v) >= 2]              # the two equal in-plane axes
-        assert len(pair) >= 2 and 0.6 <= pair[0] <= 0.95
-        assert all(0.5 <= v <= 1.0 for v in values)
-    assert len(set(spacings)) == 40 and len({sp.index(min(sp, key=lambda v: sp.count(v))) for sp in spacings}) == 3
+        in_plane = [v for v in sp if sp.count(v) >= 2]           # the two equal in-plane axes
+        assert len(in_plane) >= 2 and 0.6 <= in_plane[0] <= 0.95
+        assert all(0.5 <= v <= 1.0 for v in sp)
+        slice_axes |= {k for k, v in enumerate(sp) if sp.count(v) == 1}
+    assert len(set(spacings)) == 40 and slice_axes == {0, 1, 2}  # the slice axis lands on every array axis
