@@ -102,6 +102,11 @@ VARIANTS: dict[str, tuple] = {
     "s5-ax-gate-0.1": (DEFAULT_METHOD, {"axial_gate": 0.1}),
     "s5-ax-gate-0.25": (DEFAULT_METHOD, {"axial_gate": 0.25}),
     "s5-ax-gate-inf": (DEFAULT_METHOD, {"axial_gate": float("inf")}),
+    # session 6: the axial step kept only where the verifier pins the position along the axis (a
+    # two-sided test, `axial_probe_mm`), on the session-5 defaults
+    "s6-probe-1": (DEFAULT_METHOD, {"axial_probe_mm": 1.0}),
+    "s6-probe-2": (DEFAULT_METHOD, {"axial_probe_mm": 2.0}),
+    "s6-probe-2-gate-0.1": (DEFAULT_METHOD, {"axial_probe_mm": 2.0, "axial_gate": 0.1}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),

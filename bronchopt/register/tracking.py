@@ -158,6 +158,11 @@ class TrackingConfig:
     `judge()`, as `rotation_gate`; two poses more are scored per registered frame (~3-4 ms). On the
     five phantom sequences 0 lowered the mean ATE RMSE (with `rotation_mean` 20: 1.172 -> 1.132 mm, with
     `rotation_gain` 0.5: 1.168 -> 1.148); 0.1 and 0.25 were worse on three of five. None: off."""
+    axial_probe_mm: float | None = None
+    """(with `axial_gate`) test the step along the axis two-sidedly (`gate_correction`): it is kept only
+    if the pose moved this far forwards and backwards along the axis both score worse than the pose by
+    the gate's margin (the verifier pins the position along the axis), instead of whenever the pose
+    scores better than the pose without the step. None: the one-sided test."""
     tracker_pull: float = 0.05
     """on every registered frame the kept pose is pulled this share of the way towards the tracker's
     pose on SE(3) (`blend_toward`): a leak that bounds how far biased corrections can carry the
@@ -199,6 +204,8 @@ class TrackingConfig:
             raise ValueError(f"lumen_margin_mm must be >= 0 or None, got {self.lumen_margin_mm}")
         if self.rotation_mean is not None and self.rotation_mean < 1:
             raise ValueError(f"rotation_mean must be >= 1 or None, got {self.rotation_mean}")
+        if self.axial_probe_mm is not None and not self.axial_probe_mm > 0:
+            raise ValueError(f"axial_probe_mm must be > 0 or None, got {self.axial_probe_mm}")
         for name in ("rotation_gate", "axial_gate"):
             v = getattr(self, name)
             if v is not None and not v >= 0:
@@ -284,7 +291,7 @@ def damp_rotation(T_reg: np.ndarray, T_prior: np.ndarray, gain: float) -> np.nda
 
 def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.ndarray], np.ndarray],
                     axis: np.ndarray | None, rotation_gate: float | None,
-                    axial_gate: float | None) -> tuple[np.ndarray, bool, bool]:
+                    axial_gate: float | None, axial_probe_mm: float | None = None) -> tuple[np.ndarray, bool, bool]:
     """The per-axis observability gate: T_reg (4, 4) with each part of its correction of T_prior kept
     only where the frame's evidence observes it.
 
@@ -297,6 +304,13 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     None) keeps its part; `inf` never keeps it, unscored: the rotation is T_prior's and the axial gate
     judges that pose, its score the noise scale. One batch of at most four poses is scored (two with
     one gate).
+
+    `axial_probe_mm` (mm) replaces the axial test by a two-sided one: the step is kept only if the pose
+    is *pinned* along the axis, i.e. the same pose moved `axial_probe_mm` forwards and backwards along
+    it both score more than `axial_gate * s` above it. A score that is flat along the axis (a straight
+    tube) or that keeps falling past the pose (a biased estimate pulling the pose along the tube a
+    little further on every frame) pins nothing, where the one-sided test would keep the step whenever
+    the verifier prefers it. At most six poses are scored.
     Returns the gated pose and whether the rotation and the axial step were kept."""
     T_reg, T_prior = np.asarray(T_reg, dtype=np.float64), np.asarray(T_prior, dtype=np.float64)
     if axis is None:
@@ -316,6 +330,13 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     n = len(C)
     if axial_gate is not None:
         C += [damp_axial(T, T_prior, axis, 0.0) for T in C]
+    probing = axial_gate is not None and axial_probe_mm is not None and math.isfinite(axial_gate)
+    if probing:
+        for sign in (1.0, -1.0):
+            for T in C[:n]:
+                P = T.copy()
+                P[:3, 3] += sign * axial_probe_mm * np.asarray(axis, dtype=np.float64)
+                C.append(P)
     finite = [g for g in (rotation_gate, axial_gate) if g is not None and math.isfinite(g)]
     s = np.asarray(judge(np.stack(C)), dtype=np.float64) if finite else np.full(len(C), np.nan)
     noise = float(s[0])
@@ -329,7 +350,10 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
 
     keep_rot = observed(rotation_gate, s[0], s[1]) if n == 2 else True
     i = 0 if keep_rot else 1
-    keep_ax = observed(axial_gate, s[i], s[n + i]) if axial_gate is not None else True
+    if probing:  # pinned: both probes along the axis score worse than the pose by the margin
+        keep_ax = observed(axial_gate, s[i], s[2 * n + i]) and observed(axial_gate, s[i], s[3 * n + i])
+    else:
+        keep_ax = observed(axial_gate, s[i], s[n + i]) if axial_gate is not None else True
     pose = C[i] if keep_ax else C[n + i]
     return pose.copy(), keep_rot and not forced, keep_ax
 
@@ -412,7 +436,7 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         if gated and judge is not None and not np.array_equal(result.pose, prior):
             axis = axes.tangent(prior[:3, 3]) if config.axial_gate is not None and not anchored else None
             pose, _, _ = gate_correction(result.pose, prior, judge, axis, config.rotation_gate,
-                                         config.axial_gate if axis is not None else None)
+                                         config.axial_gate if axis is not None else None, config.axial_probe_mm)
             result = replace(result, pose=pose)
         t3 = time.perf_counter()
         if anchored:

@@ -378,3 +378,30 @@ def test_unmeasured_lumen_projections_are_not_carried(small_case, camera):
         assert all(small_case.sdf.sample(r.pose[:3, 3]) <= -0.5 + 0.05 for r in recs)
     assert np.linalg.norm(runs[True][-1].pose[:3, 3] - E[-1][:3, 3]) > 0.5
     assert np.allclose(runs[False][-1].pose, E[-1])
+
+
+def test_the_two_sided_axial_test_keeps_only_a_pinned_position():
+    from bronchopt.register.tracking import gate_correction
+
+    axis = np.array([0.0, 0.0, 1.0])
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0, 0], [1.0, 0.0, 2.0])
+
+    def slope_along_axis(P):  # the score keeps falling along +z past the result: a biased pull, no minimum
+        c = np.asarray(P)[:, :3, 3]
+        return 1.0 + np.square(c[:, :2] - reg[:2, 3]).sum(-1) / 100.0 - 0.01 * c[:, 2]
+
+    # the one-sided test keeps the step (the result scores better than without it); the two-sided does not
+    assert gate_correction(reg, prior, slope_along_axis, axis, None, 0.0)[2]
+    T, _, keep_ax = gate_correction(reg, prior, slope_along_axis, axis, None, 0.0, axial_probe_mm=1.0)
+    assert not keep_ax and np.allclose(T[:3, 3], [1.0, 0.0, 0.0])
+    # a minimum at the result pins it: kept, whether the rotation is gated or forced to the prior's
+    for rotation_gate in (None, 0.5, float("inf")):
+        T, _, keep_ax = gate_correction(reg, prior, _translation_judge(reg[:3, 3]), axis, rotation_gate, 0.0,
+                                        axial_probe_mm=1.0)
+        assert keep_ax and np.allclose(T[:3, 3], reg[:3, 3])
+    # a minimum 0.8 mm past the result: the probe 1 mm back scores worse, the probe 1 mm on better
+    T, _, keep_ax = gate_correction(reg, prior, _translation_judge(reg[:3, 3] + [0, 0, 0.8]), axis, None, 0.0,
+                                    axial_probe_mm=1.0)
+    assert not keep_ax
+    with pytest.raises(ValueError):
+        TrackingConfig(axial_probe_mm=0.0)
