@@ -107,6 +107,11 @@ VARIANTS: dict[str, tuple] = {
     "s6-probe-1": (DEFAULT_METHOD, {"axial_probe_mm": 1.0}),
     "s6-probe-2": (DEFAULT_METHOD, {"axial_probe_mm": 2.0}),
     "s6-probe-2-gate-0.1": (DEFAULT_METHOD, {"axial_probe_mm": 2.0, "axial_gate": 0.1}),
+    # session 6, round 2: a stronger leak towards the tracker along the axis (`axial_pull`), and a
+    # tighter error budget around the tracker (`max_correction_mm`)
+    "s6-axial-pull-0.1": (DEFAULT_METHOD, {"axial_pull": 0.1}),
+    "s6-axial-pull-0.2": (DEFAULT_METHOD, {"axial_pull": 0.2}),
+    "s6-budget-6": (DEFAULT_METHOD, {"max_correction_mm": 6.0}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),

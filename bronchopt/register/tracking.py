@@ -172,6 +172,11 @@ class TrackingConfig:
     4"): 0.05 with `lumen_carry` False and the tracker's rotation, mean ATE RMSE 2.48 mm over the 15
     (0.1: 2.59); at SI 0.01 it bounds the wrong corrections (ph100 s5: 3.23 -> 2.21 mm, max 8.84 ->
     4.12), on clean sequences it costs 0.03 mm (mean 1.13 -> 1.17 mm with the tracker's rotation)."""
+    axial_pull: float = 0.0
+    """on every registered frame, after `tracker_pull`, the carried state's offset from the tracker
+    along the airway's axis (the tangent of the centerline nearest the state's camera centre) shrinks
+    by this share more: a leak where a tube leaves the position least fixed by the depth, so that
+    biased steps along a tube cannot pile up there (0: off)."""
     lumen_carry: bool = False
     """True (sessions 2-3): the pose moved into the lumen (`lumen_margin_mm`) is what the next frame's
     prior is composed from, so every projection of a frame that nothing measured becomes part of the
@@ -190,6 +195,8 @@ class TrackingConfig:
         check_literals(self)
         if not 0.0 <= self.smoothing_gain <= 1.0:
             raise ValueError(f"smoothing_gain must be in [0, 1], got {self.smoothing_gain}")
+        if not 0.0 <= self.axial_pull <= 1.0:
+            raise ValueError(f"axial_pull must be in [0, 1], got {self.axial_pull}")
         if not 0.0 <= self.tracker_pull <= 1.0:
             raise ValueError(f"tracker_pull must be in [0, 1], got {self.tracker_pull}")
         if self.reanchor_after < 1:
@@ -399,7 +406,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     records: list[TrackRecord] = []
     rejected_run = 0
     measured = 0  # rotation measurements since the last anchor (`rotation_mean`)
-    axes = CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None else None
+    axes = (CenterlineAxes(case.tree) if config.anchor_axial_gain < 1.0 or config.axial_gate is not None
+            or config.axial_pull > 0 else None)
     last_registered = -math.inf
     state = tracker[0]  # the pose the next prior is composed from (`lumen_carry`)
     for k in range(len(times)):
@@ -477,6 +485,8 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
         state = pose if (config.lumen_carry or measured_frame) else prior_state
         if config.tracker_pull > 0 and not anchored:
             state = blend_toward(state, tracker[k], config.tracker_pull)
+        if config.axial_pull > 0 and not anchored:
+            state = damp_axial(state, tracker[k], axes.tangent(state[:3, 3]), 1.0 - config.axial_pull)
         pose = state
         if config.lumen_margin_mm is not None:
             pose = into_lumen(pose, case.sdf, config.lumen_margin_mm)
