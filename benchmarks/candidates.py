@@ -5,7 +5,8 @@
     BRONCHOPT_WEIGHTS_DIR=DIR PYTHONPATH=benchmarks \
         .venv/bin/bronchopt evaluate DATASET --method candidates:bronchopt --out RESULTS
 
-`BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_MAX_SCORE`: the
+`BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_DEPTH_TTA`: its
+test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
@@ -33,10 +34,15 @@ def _verifier() -> VerifierConfig:
     return VerifierConfig(**changes)
 
 
+def _estimator():
+    """The environment's depth network and test-time augmentation (see the module docstring)."""
+    tta = os.environ.get("BRONCHOPT_DEPTH_TTA")
+    return load_depth_estimator(os.environ.get("BRONCHOPT_DEPTH_NET") or None, None if tta is None else int(tta))
+
+
 def diffrend_best() -> DiffRendMethod:
     """`diffrend-best` with the environment's depth network and gate (see the module docstring)."""
-    path = os.environ.get("BRONCHOPT_DEPTH_NET") or None
-    return DiffRendMethod(**VARIANTS["diffrend-best"], estimator=load_depth_estimator(path), verifier=_verifier())
+    return DiffRendMethod(**VARIANTS["diffrend-best"], estimator=_estimator(), verifier=_verifier())
 
 
 def bronchopt() -> pipeline.BronchOptPipeline:

@@ -281,3 +281,21 @@ def read_depth_array(path: str | Path, scale: float = DEPTH_SCALE) -> np.ndarray
     if a.ndim != 2 or img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise InputError(f"{path}: a depth PNG must be one 16-bit channel, got mode {img.mode}, shape {a.shape}.")
     return a.astype(np.float32) / np.float32(scale)
+
+
+def dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Element `k` (0..7) of the square's symmetry group on the last two dims of x (..., H, W):
+    a left-right flip when k >= 4, then `k % 4` counter-clockwise quarter turns."""
+    if not 0 <= k < 8:
+        raise ValueError(f"k must be in 0..7, got {k}")
+    if k >= 4:
+        x = x.flip(-1)
+    return torch.rot90(x, k % 4, dims=(-2, -1))
+
+
+def dihedral_inverse(x: torch.Tensor, k: int) -> torch.Tensor:
+    """The inverse of `dihedral(., k)`: `dihedral_inverse(dihedral(x, k), k) == x`."""
+    if not 0 <= k < 8:
+        raise ValueError(f"k must be in 0..7, got {k}")
+    x = torch.rot90(x, -(k % 4), dims=(-2, -1))
+    return x.flip(-1) if k >= 4 else x

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import from_dict
-from bronchopt.images import resize_map, resize_rgb
+from bronchopt.images import dihedral, dihedral_inverse, resize_map, resize_rgb
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
@@ -167,15 +167,30 @@ class DepthNet(nn.Module):
         return DepthNetOutput(log_depth=self.head(torch.cat([x, rgb - 0.5], dim=1))[:, 0])
 
 
+TTA_ELEMENTS = {1: (0,), 2: (0, 4), 4: (0, 1, 2, 3), 8: tuple(range(8))}
+"""Test-time augmentation: the elements of the square's symmetry group (`images.dihedral`) whose
+predictions are averaged, by their count: 1 none, 2 the left-right flip, 4 the quarter turns, 8 all.
+The network was trained under all eight (`train/depth.py`), and a light at the lens makes the image
+formation symmetric under them (for a centred principal point)."""
+
+DEFAULT_TTA = 1
+"""The test-time augmentation of `load_depth_estimator` (a count in `TTA_ELEMENTS`)."""
+
+
 class DepthNetEstimator:
     """A `DepthEstimator` around a `DepthNet`: resizes in and out, no gradient, never edits its input.
 
     Args:
         net: the network; it is put in eval mode.
+        tta: test-time augmentation, a count in `TTA_ELEMENTS`: the log-depths predicted for that many
+            flips / quarter turns of the image are turned back and averaged (`tta` times the cost).
     """
 
-    def __init__(self, net: DepthNet) -> None:
+    def __init__(self, net: DepthNet, tta: int = 1) -> None:
+        if tta not in TTA_ELEMENTS:
+            raise ValueError(f"tta must be one of {sorted(TTA_ELEMENTS)}, got {tta!r}")
         self.net = net.eval()
+        self.tta = tta
 
     @property
     def device(self) -> torch.device:
@@ -195,7 +210,14 @@ class DepthNetEstimator:
             raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
         H, W = rgb.shape[-2:]
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
-        z = resize_map(self.net(x).log_depth, (H, W))
+        ks = TTA_ELEMENTS[self.tta]
+        if len(ks) == 1:
+            z = self.net(x).log_depth
+        else:  # one batch of every transformed image; each prediction turned back, then the mean
+            B = x.shape[0]
+            zk = self.net(torch.cat([dihedral(x, k) for k in ks])).log_depth
+            z = torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
+        z = resize_map(z, (H, W))
         return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
 
 
@@ -218,14 +240,15 @@ def load_depth_net(path: str | Path | None = None) -> DepthNet:
     return net
 
 
-def load_depth_estimator(path: str | Path | None = None) -> DepthEstimator:
+def load_depth_estimator(path: str | Path | None = None, tta: int | None = None) -> DepthEstimator:
     """Load a `DepthNet` checkpoint as a `DepthEstimator` (CPU, eval mode, no gradient).
 
     Args:
         path: a file written by `save_depth_net` (e.g. `RUN_DIR/depth_net.pt` of `bronchopt train
             depth`); None = the checkpoint shipped in `bronchopt/weights/depth_net.pt`.
+        tta: test-time augmentation (`DepthNetEstimator`); None = `DEFAULT_TTA`.
     Raises:
         InputError: the file is missing or is not a depth-network checkpoint.
     """
-    return DepthNetEstimator(load_depth_net(path))
+    return DepthNetEstimator(load_depth_net(path), DEFAULT_TTA if tta is None else tta)
 

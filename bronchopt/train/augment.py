@@ -34,6 +34,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from bronchopt.images import dihedral, dihedral_inverse  # noqa: F401  (the group lives with the images)
+
 __all__ = [
     "photometric_jitter",
     "gaussian_blur",
@@ -171,16 +173,6 @@ def filter_depth(depth: torch.Tensor, op: Callable[[torch.Tensor], torch.Tensor]
     out = op(torch.stack([depth * valid, valid], dim=1))
     num, den = out[:, 0], out[:, 1]
     return torch.where(den > 0.5, num / den.clamp_min(1e-6), torch.zeros_like(num))
-
-
-def dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Element `k` (0..7) of the square's symmetry group on the last two dims of x (..., H, W):
-    a left-right flip when k >= 4, then `k % 4` counter-clockwise quarter turns."""
-    if not 0 <= k < 8:
-        raise ValueError(f"k must be in 0..7, got {k}")
-    if k >= 4:
-        x = x.flip(-1)
-    return torch.rot90(x, k % 4, dims=(-2, -1))
 
 
 def random_dihedral(*tensors: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
