@@ -85,3 +85,35 @@ def test_shipped_checkpoint(shipped):
     assert all(not p.requires_grad or p.grad is None for p in net.parameters())
     d = shipped(torch.rand(1, 3, 200, 200))
     assert d.shape == (1, 200, 200) and (d > 0).all()
+
+
+def test_dihedral_inverse_undoes_each_element():
+    from bronchopt.images import dihedral, dihedral_inverse
+
+    x = torch.arange(2 * 3 * 4 * 4, dtype=torch.float32).reshape(2, 3, 4, 4)
+    assert len({tuple(dihedral(x, k).flatten().tolist()) for k in range(8)}) == 8
+    for k in range(8):
+        assert torch.equal(dihedral_inverse(dihedral(x, k), k), x)
+    with pytest.raises(ValueError):
+        dihedral_inverse(x, 8)
+
+
+def test_test_time_augmentation_averages_the_turned_back_predictions():
+    from bronchopt.images import dihedral, dihedral_inverse
+
+    torch.manual_seed(0)
+    net = DepthNet(SMALL).eval()
+    rgb = torch.rand(2, 3, 32, 32)  # the working size: no resizing between the net and the check
+    plain, flip = DepthNetEstimator(net), DepthNetEstimator(net, tta=2)
+    with torch.no_grad():
+        z = torch.stack([dihedral_inverse(net(dihedral(rgb, k)).log_depth, k) for k in (0, 4)]).mean(0)
+    expected = torch.exp(z - z.mean(dim=(-2, -1), keepdim=True))
+    assert torch.allclose(flip(rgb), expected, atol=1e-5)
+    assert not torch.allclose(flip(rgb), plain(rgb), atol=1e-3)  # an untrained net is not symmetric
+    # averaging over the whole group makes the estimate equivariant: turn the image, the depth turns
+    full = DepthNetEstimator(net, tta=8)
+    for k in (1, 4, 7):
+        assert torch.allclose(full(dihedral(rgb, k)), dihedral(full(rgb), k), atol=1e-4)
+    assert DepthNetEstimator(net).tta == 1 and load_depth_estimator(tta=4).tta == 4
+    with pytest.raises(ValueError):
+        DepthNetEstimator(net, tta=3)
