@@ -173,8 +173,12 @@ predictions are averaged, by their count: 1 none, 2 the left-right flip, 4 the q
 The network was trained under all eight (`train/depth.py`), and a light at the lens makes the image
 formation symmetric under them (for a centred principal point)."""
 
-DEFAULT_TTA = 1
-"""The test-time augmentation of `load_depth_estimator` (a count in `TTA_ELEMENTS`)."""
+DEFAULT_TTA = 4
+"""The test-time augmentation of `load_depth_estimator` (a count in `TTA_ELEMENTS`): the four quarter
+turns. Chosen on phantoms only (BENCHMARKS.md "Session 6: ... test-time augmentation"): `diffrend-best`
+on the pooled coarse-voxel selection sets 0.766 / 0.1175 -> 0.735 / 0.1117 mm / rad, on the 0.5 mm sets
+0.625 / 0.1145 -> 0.649 / 0.1158 (within the rule's bound), worse 2.1 % on each; the flip alone (2) was
+worse on the coarse sets. It costs three more network passes per frame (~35 ms on one thread)."""
 
 
 class DepthNetEstimator:

@@ -7,7 +7,7 @@ import torch
 
 from bronchopt.config import from_dict
 from bronchopt.errors import InputError
-from bronchopt.models.depth_net import (SHIPPED_CHECKPOINT, DepthEstimator, DepthNet, DepthNetConfig,
+from bronchopt.models.depth_net import (DEFAULT_TTA, SHIPPED_CHECKPOINT, DepthEstimator, DepthNet, DepthNetConfig,
                                         DepthNetEstimator, load_depth_estimator, parameter_count, save_depth_net)
 
 SMALL = DepthNetConfig(size=32, channels=(4, 8, 8), head_channels=4)
@@ -56,11 +56,13 @@ def test_save_load_round_trip(tmp_path):
     net = DepthNet(SMALL).eval()
     path = tmp_path / "d.pt"
     save_depth_net(net, path, meta={"note": "test"}, half=False)
-    est = load_depth_estimator(path)
+    est = load_depth_estimator(path)  # with the default test-time augmentation
     rgb = torch.rand(1, 3, 32, 32)
-    assert torch.allclose(est(rgb), DepthNetEstimator(net)(rgb), atol=1e-6)
+    assert est.tta == DEFAULT_TTA
+    assert torch.allclose(est(rgb), DepthNetEstimator(net, DEFAULT_TTA)(rgb), atol=1e-6)
+    assert torch.allclose(load_depth_estimator(path, tta=1)(rgb), DepthNetEstimator(net)(rgb), atol=1e-6)
     save_depth_net(net, path, half=True)
-    assert torch.allclose(load_depth_estimator(path)(rgb), DepthNetEstimator(net)(rgb), rtol=2e-2)
+    assert torch.allclose(load_depth_estimator(path, tta=1)(rgb), DepthNetEstimator(net)(rgb), rtol=2e-2)
 
 
 def test_bad_checkpoints(tmp_path):
