@@ -69,6 +69,18 @@ class DepthSource:
         shipped = self.kind == "estimate" and (self._estimator is None or self._loaded_shipped)
         return [str(SHIPPED_CHECKPOINT)] if shipped else []
 
+    def tta(self) -> int | None:
+        """The estimator's test-time augmentation (`models.depth_net.TTA_ELEMENTS`), for provenance:
+        the packaged default when the packaged network is (to be) loaded; None for the oracle or an
+        estimator that does not say."""
+        if self.kind != "estimate":
+            return None
+        if self._estimator is None:
+            from bronchopt.models.depth_net import DEFAULT_TTA
+
+            return DEFAULT_TTA
+        return getattr(self._estimator, "tta", None)
+
     def __call__(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
         """`(H, W)` depth of `frame` for `camera` (relative for an estimate, mm for the oracle)."""
         if self.kind == "oracle":
@@ -199,7 +211,7 @@ class DiffRendMethod:
 
     def describe(self) -> dict:
         """Provenance: the resolved settings and the weight files used."""
-        return {"config": {"refiner": asdict(self.config), "depth": self.depth.kind,
+        return {"config": {"refiner": asdict(self.config), "depth": self.depth.kind, "depth_tta": self.depth.tta(),
                            "hypotheses": None if self.hypotheses is None else asdict(self.hypotheses),
                            "verifier": asdict(self.verifier)},
                 "weights": self.depth.weights()}

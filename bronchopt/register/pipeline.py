@@ -143,7 +143,7 @@ class BronchOptPipeline:
 
     def describe(self) -> dict:
         """Provenance: the resolved settings and the weight files used."""
-        return {"config": {**asdict(self.config), "size": self.size},
+        return {"config": {**asdict(self.config), "size": self.size, "depth_tta": self.depth.tta()},
                 "weights": self._weights + self.depth.weights()}
 
     def parts_for(self, case: Case) -> tuple[CaseParts, float]:

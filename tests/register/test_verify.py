@@ -133,6 +133,12 @@ def test_every_builtin_method_describes_itself():
         json.dumps(d)  # JSON-serialisable provenance
         assert all(isinstance(w, str) for w in d["weights"])
     assert make_method("bronchopt").describe()["weights"][0].endswith("encoder.pt")
+    # the depth estimate's test-time augmentation is part of the recorded settings
+    from bronchopt.models.depth_net import DEFAULT_TTA
+
+    assert make_method("bronchopt").describe()["config"]["depth_tta"] == DEFAULT_TTA
+    assert make_method("diffrend-best").describe()["config"]["depth_tta"] == DEFAULT_TTA
+    assert make_method("diffrend-oracle").describe()["config"]["depth_tta"] is None
 
 
 def test_the_relative_gate_judges_the_best_candidate_against_the_frames_scale(small_case, renderer, camera,
