@@ -214,13 +214,10 @@ class DepthNetEstimator:
             raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
         H, W = rgb.shape[-2:]
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
-        ks = TTA_ELEMENTS[self.tta]
-        if len(ks) == 1:
-            z = self.net(x).log_depth
-        else:  # one batch of every transformed image; each prediction turned back, then the mean
-            B = x.shape[0]
-            zk = self.net(torch.cat([dihedral(x, k) for k in ks])).log_depth
-            z = torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
+        # one batch of every transformed image; each prediction turned back, then their mean
+        ks, B = TTA_ELEMENTS[self.tta], x.shape[0]
+        zk = self.net(torch.cat([dihedral(x, k) for k in ks])).log_depth
+        z = torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
         z = resize_map(z, (H, W))
         return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
 

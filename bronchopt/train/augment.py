@@ -34,7 +34,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-from bronchopt.images import dihedral, dihedral_inverse  # noqa: F401  (the group lives with the images)
+from bronchopt.images import dihedral  # noqa: F401  (re-exported: the group lives with the images)
 
 __all__ = [
     "photometric_jitter",
