@@ -112,6 +112,8 @@ VARIANTS: dict[str, tuple] = {
     "s6-axial-pull-0.1": (DEFAULT_METHOD, {"axial_pull": 0.1}),
     "s6-axial-pull-0.2": (DEFAULT_METHOD, {"axial_pull": 0.2}),
     "s6-budget-6": (DEFAULT_METHOD, {"max_correction_mm": 6.0}),
+    # session 7, round 4: a weaker axial leak, for a rule that puts "never worse than the tracker" first
+    "s7-axial-pull-0.05": (DEFAULT_METHOD, {"axial_pull": 0.05}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),
