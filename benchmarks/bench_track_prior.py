@@ -114,6 +114,8 @@ VARIANTS: dict[str, tuple] = {
     "s6-budget-6": (DEFAULT_METHOD, {"max_correction_mm": 6.0}),
     # session 7, round 4: a weaker axial leak, for a rule that puts "never worse than the tracker" first
     "s7-axial-pull-0.05": (DEFAULT_METHOD, {"axial_pull": 0.05}),
+    # the default of rounds 1-4 (before session 7 made `axial_pull` 0.05 the default)
+    "s6-default": (DEFAULT_METHOD, {"axial_pull": 0.0}),
     "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),
@@ -128,6 +130,11 @@ VARIANTS: dict[str, tuple] = {
     "no-lumen-carry-pull-0.05-rot-tracker": (DEFAULT_METHOD, {}),  # = session 4's default
     "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
 }
+for _name, (_method, _overrides) in VARIANTS.items():
+    # every variant measured before session 7 made `axial_pull` 0.05 the default keeps 0, so that its
+    # row reproduces; "default" follows the code
+    if _name != "default" and "axial_pull" not in _overrides:
+        _overrides["axial_pull"] = 0.0
 
 
 def _parse_sequence(spec: str) -> tuple[str, int, float, float]:

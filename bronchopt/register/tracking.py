@@ -172,11 +172,13 @@ class TrackingConfig:
     4"): 0.05 with `lumen_carry` False and the tracker's rotation, mean ATE RMSE 2.48 mm over the 15
     (0.1: 2.59); at SI 0.01 it bounds the wrong corrections (ph100 s5: 3.23 -> 2.21 mm, max 8.84 ->
     4.12), on clean sequences it costs 0.03 mm (mean 1.13 -> 1.17 mm with the tracker's rotation)."""
-    axial_pull: float = 0.0
+    axial_pull: float = 0.05
     """on every registered frame, after `tracker_pull`, the carried state's offset from the tracker
     along the airway's axis (the tangent of the centerline nearest the state's camera centre) shrinks
     by this share more: a leak where a tube leaves the position least fixed by the depth, so that
-    biased steps along a tube cannot pile up there (0: off)."""
+    biased steps along a tube cannot pile up there (0: off, the default until session 6). 0.05 chosen
+    in session 7's round 4 (BENCHMARKS.md), the rule putting "never worse than the tracker" first: on 25
+    new phantom cells it was worse than the tracker on none (0: one) at +0.06 mm on the clean cells."""
     lumen_carry: bool = False
     """True (sessions 2-3): the pose moved into the lumen (`lumen_margin_mm`) is what the next frame's
     prior is composed from, so every projection of a frame that nothing measured becomes part of the
