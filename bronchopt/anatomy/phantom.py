@@ -53,6 +53,7 @@ __all__ = [
     "write_phantom",
     "kitaoka_angles",
     "centerline_path_for",
+    "ct_noise_for",
     "check_phantom_out",
     "ct_resample",
     "ct_spacing_for",
@@ -623,7 +624,8 @@ def ct_spacing_for(seed: int) -> tuple[float, float, float]:
     return tuple(round(v, 3) for v in spacing)
 
 
-def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Phantom:
+def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float], segmentation_noise: float = 0.0,
+                seed: int = 0) -> Phantom:
     """The phantom as a CT at another voxel size (mm per array axis, e.g. anisotropic) would segment it.
 
     Each voxel of the coarser grid is airway when the share of the fine mask inside it (a box the size
@@ -632,9 +634,15 @@ def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Pha
     segmentations at 0.6-1 mm carry the staircase and facets this produces, which the 0.5 mm phantoms
     lack (BENCHMARKS.md, "Session 5: depth on coarse voxels").
 
+    `segmentation_noise` > 0 also gives the boundary the voxel-scale irregularity of a real
+    segmentation (a thresholded CT, or a network's mask): noise of that standard deviation, smooth over
+    about one voxel (`seed`), is added to the share on the voxels within one voxel of the boundary
+    before the threshold; the largest connected component is kept and its holes filled, so the tree
+    stays one closed lumen (BENCHMARKS.md, "Session 7: segmentation noise").
+
     Raises:
         InputError: a spacing that is not three sizes within `limits.SPACING_MM`, or finer than the
-            phantom's own voxels.
+            phantom's own voxels; a `segmentation_noise` outside [0, 0.5].
     """
     from scipy import ndimage
 
@@ -643,6 +651,8 @@ def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Pha
     if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp < SPACING_MM[0]) or np.any(sp > SPACING_MM[1]):
         raise InputError(f"The CT spacing must be three voxel sizes of {SPACING_MM[0]}-{SPACING_MM[1]} mm, "
                          f"got {spacing_mm!r}.")
+    if not 0.0 <= segmentation_noise <= 0.5:
+        raise InputError(f"The segmentation noise must be within 0-0.5 (a share of a voxel), got {segmentation_noise!r}.")
     if np.any(sp < fine - 1e-9):
         raise InputError(f"The CT spacing {tuple(sp)} mm is finer than the phantom's voxels {tuple(fine)} mm.")
     step = sp / fine                                      # coarse voxel in fine voxels, per axis
@@ -654,10 +664,36 @@ def ct_resample(phantom: Phantom, spacing_mm: tuple[float, float, float]) -> Pha
     grid = np.meshgrid(*[np.arange(n) * st + 0.5 * (b % 2 == 0) for n, st, b in zip(shape, step, box)],
                        indexing="ij", sparse=True)
     coords = np.stack(np.broadcast_arrays(*grid)).reshape(3, -1)
-    mask = ndimage.map_coordinates(share, coords, order=1, mode="constant").reshape(shape) >= 0.5
+    share = ndimage.map_coordinates(share, coords, order=1, mode="constant").reshape(shape)
+    mask = share >= 0.5
+    if segmentation_noise > 0:
+        mask = _noisy_boundary(mask, share, segmentation_noise, seed)
     affine = phantom.affine.copy()
     affine[:3, :3] = phantom.affine[:3, :3] @ np.diag(step)
     return Phantom(mask=mask, affine=affine, tree=phantom.tree, config=phantom.config, seed=phantom.seed)
+
+
+def _noisy_boundary(mask: np.ndarray, share: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """`ct_resample`'s segmentation noise: the boundary band's share plus smooth noise, thresholded;
+    the largest component, holes filled. mask, share: (I, J, K) bool / float."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng([int(seed), 7])
+    noise = ndimage.gaussian_filter(rng.standard_normal(mask.shape).astype(np.float32), 1.0)
+    noise *= sigma / max(float(noise.std()), 1e-12)
+    band = ndimage.binary_dilation(mask) & ~ndimage.binary_erosion(mask)
+    noisy = np.where(band, share + noise >= 0.5, mask)
+    labels, count = ndimage.label(noisy)
+    if count > 1:
+        sizes = ndimage.sum_labels(noisy, labels, index=np.arange(1, count + 1))
+        noisy = labels == 1 + int(np.argmax(sizes))
+    return ndimage.binary_fill_holes(noisy)
+
+
+def ct_noise_for(seed: int) -> float:
+    """A segmentation-noise level (`ct_resample`) drawn from `seed`: U(0.1, 0.3) of a voxel. The range
+    was set before any training with it and not tuned (BENCHMARKS.md, "Session 7")."""
+    return round(float(np.random.default_rng([int(seed), 9]).uniform(0.1, 0.3)), 3)
 
 
 def check_phantom_out(out_path: str | Path) -> Path:

@@ -6,6 +6,9 @@
     RUN/cases/pSct/, RUN/data/pSct/
                              the same phantom resampled as a CT of coarser voxels (`ct_resample` at
                              `ct_spacing_for(S)`), for the depth network only (preset `ct_pairs`)
+    RUN/cases/pSctn/, RUN/data/pSctn/
+                             a second coarse copy with a real segmentation's boundary noise
+                             (`ct_resample(..., ct_noise_for(S))`), depth network only (`ctn_pairs`)
     RUN/runs/depth/          bronchopt train depth        -> depth_net.pt
     RUN/runs/encoder/        bronchopt train encoder      -> encoder.pt (InfoNCE fine-tuning)
     RUN/encoder_untuned.pt   the same encoder at its seeded initialisation (the "untuned" ablation)
@@ -92,6 +95,8 @@ class TrainAllPreset:
             copy gets `val_pairs`), which the depth network trains (and validates) on beside the
             phantoms themselves; 0: none. Real segmentations have 0.6-1 mm voxels, whose staircase and
             facets the 0.5 mm phantoms lack (BENCHMARKS.md, "Session 5: depth on coarse voxels").
+        ctn_pairs: the same for a second coarse copy with segmentation noise on its boundary (`pSctn`;
+            BENCHMARKS.md, "Session 7: segmentation noise"); 0: none.
     """
 
     seeds: tuple[int, ...] = (100, 101, 102, 103, 104, 105, 106, 107)
@@ -102,7 +107,7 @@ class TrainAllPreset:
     size: int = 128
     encoder_preset: str = "cpu"
     pose_preset: str = "cpu"
-    epochs: dict = field(default_factory=lambda: {"depth": 4, "encoder": 2, "offsetnet": 8, "pose": 4, "mlp": 6})
+    epochs: dict = field(default_factory=lambda: {"depth": 3, "encoder": 2, "offsetnet": 8, "pose": 4, "mlp": 6})
     lr: dict = field(default_factory=lambda: {"depth": 1e-3, "encoder": 3e-4, "offsetnet": 1e-3, "pose": 3e-4,
                                               "mlp": 3e-4})
     batch: dict = field(default_factory=lambda: {"depth": 16, "encoder": 32, "offsetnet": 32, "pose": 16,
@@ -110,6 +115,7 @@ class TrainAllPreset:
     max_pose_pairs_per_case: int = 500
     still_share: float = 0.2
     ct_pairs: int = 500
+    ctn_pairs: int = 500
 
 
 TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
@@ -117,7 +123,7 @@ TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
     "tiny": TrainAllPreset(seeds=(0, 1), generations=3, pairs=24, val_pairs=8, image_size=64, size=32,
                            epochs={"depth": 1, "encoder": 1, "offsetnet": 1, "pose": 1, "mlp": 1},
                            batch={"depth": 8, "encoder": 8, "offsetnet": 8, "pose": 8, "mlp": 8},
-                           max_pose_pairs_per_case=0, still_share=0.25, ct_pairs=8),
+                           max_pose_pairs_per_case=0, still_share=0.25, ct_pairs=8, ctn_pairs=8),
     "paper": TrainAllPreset(size=224, encoder_preset="vits16", pose_preset="paper",
                             epochs={"depth": 20, "encoder": 300, "offsetnet": 50, "pose": 50, "mlp": 50},
                             lr={"depth": 1e-3, "encoder": 1e-4, "offsetnet": 1e-3, "pose": 1e-4, "mlp": 1e-4},
@@ -152,7 +158,8 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     `stages` the names (of `STAGES`) to run, None = all.
     Returns train_all.json's content. Raises InputError on bad settings.
     """
-    from bronchopt.anatomy.phantom import PhantomConfig, ct_resample, ct_spacing_for, generate_phantom, write_phantom
+    from bronchopt.anatomy.phantom import (PhantomConfig, ct_noise_for, ct_resample, ct_spacing_for, generate_phantom,
+                                           write_phantom)
     from bronchopt.case import prepare_case
     from bronchopt.dataset.writer import make_dataset
     from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
@@ -188,20 +195,23 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     t0 = time.perf_counter()
     data = [out / "data" / f"p{seed}" for seed in preset.seeds]
     ct_data = [out / "data" / f"p{seed}ct" for seed in preset.seeds] if preset.ct_pairs else []
+    ctn_data = [out / "data" / f"p{seed}ctn" for seed in preset.seeds] if preset.ctn_pairs else []
 
     def build_data() -> None:
         for i, seed in enumerate(preset.seeds):
             last = i == len(preset.seeds) - 1
             phantom = None  # generated once per seed, for the phantom and its coarse copy
-            for name, pairs, spacing in ((f"p{seed}", preset.pairs, None),
-                                         (f"p{seed}ct", preset.ct_pairs, ct_spacing_for(seed))):
+            for name, pairs, spacing, noise in ((f"p{seed}", preset.pairs, None, 0.0),
+                                                (f"p{seed}ct", preset.ct_pairs, ct_spacing_for(seed), 0.0),
+                                                (f"p{seed}ctn", preset.ctn_pairs, ct_spacing_for(seed),
+                                                 ct_noise_for(seed))):
                 if not pairs:
                     continue
                 case, ds = out / "cases" / name, out / "data" / name
                 if not (case / "case.json").is_file():
                     log(f"[train all] phantom {name}: generate and prepare")
                     phantom = phantom or generate_phantom(seed, phantom_config)
-                    nifti, _ = write_phantom(phantom if spacing is None else ct_resample(phantom, spacing),
+                    nifti, _ = write_phantom(phantom if spacing is None else ct_resample(phantom, spacing, noise, seed),
                                              out / "phantoms" / f"{name}.nii.gz")
                     prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
                 if not (ds / "dataset.json").is_file():
@@ -216,7 +226,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     else:
         log("[train all] data: not in --stages, not run")
     train_data, val_data = data[:-1], data[-1:]
-    depth_train, depth_val = train_data + ct_data[:-1], val_data + ct_data[-1:]
+    depth_train, depth_val = train_data + ct_data[:-1] + ctn_data[:-1], val_data + ct_data[-1:] + ctn_data[-1:]
 
     def cfg(task: str, **kw) -> TrainConfig:
         return TrainConfig(epochs=preset.epochs[task], batch_size=preset.batch[task], lr=preset.lr[task],
