@@ -18,9 +18,12 @@ def _cmd_phantom(args: argparse.Namespace) -> None:
     config = PhantomConfig(voxel_size_mm=args.voxel_size, generations=args.generations)
     phantom = generate_phantom(args.seed, config)
     voxels = f"{args.voxel_size} mm"
+    if args.segmentation_noise and args.ct_spacing is None:
+        raise InputError("--segmentation-noise needs --ct-spacing (it roughens the resampled mask's boundary).")
     if args.ct_spacing is not None:
-        phantom = ct_resample(phantom, tuple(args.ct_spacing))
-        voxels = " x ".join(f"{v:g}" for v in args.ct_spacing) + " mm (CT-resampled)"
+        phantom = ct_resample(phantom, tuple(args.ct_spacing), args.segmentation_noise, args.seed)
+        voxels = " x ".join(f"{v:g}" for v in args.ct_spacing) + " mm (CT-resampled" + (
+            f", segmentation noise {args.segmentation_noise:g})" if args.segmentation_noise else ")")
     nifti, centerline = write_phantom(phantom, args.out)
     print(f"phantom seed {args.seed}: {phantom.mask.shape} voxels at {voxels}, "
           f"{len(phantom.tree.branches)} branches -> {nifti} (ground truth: {centerline})")
@@ -107,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ct-spacing", type=float, nargs=3, metavar=("SX", "SY", "SZ"),
                    help="resample the mask as a CT of these voxel sizes (mm per axis, at least --voxel-size) "
                         "would segment it: the staircase and facets of real segmentations")
+    p.add_argument("--segmentation-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="with --ct-spacing: roughen the boundary as a real segmentation's is (noise of this "
+                        "share of a voxel, 0-0.5, on the partial volume; default 0)")
     p.set_defaults(func=_cmd_phantom)
 
     p = sub.add_parser("prepare", help="airway segmentation -> mesh, centerline, SDF (a case folder)")

@@ -192,12 +192,52 @@ def test_ct_resample_keeps_the_anatomy_on_coarser_anisotropic_voxels(phantoms):
             ct_resample(p, bad)
 
 
+def test_segmentation_noise_roughens_only_the_boundary_and_keeps_one_closed_lumen(phantoms):
+    from scipy import ndimage
+
+    from bronchopt.anatomy.phantom import ct_noise_for
+
+    p = phantoms[2]
+    plain = ct_resample(p, (0.6, 0.8, 0.8))
+    noisy = ct_resample(p, (0.6, 0.8, 0.8), segmentation_noise=0.2, seed=4)
+    again = ct_resample(p, (0.6, 0.8, 0.8), segmentation_noise=0.2, seed=4)
+    other = ct_resample(p, (0.6, 0.8, 0.8), segmentation_noise=0.2, seed=5)
+    np.testing.assert_array_equal(noisy.mask, again.mask)                 # deterministic per seed
+    assert (noisy.mask != other.mask).any()
+    np.testing.assert_array_equal(noisy.affine, plain.affine)
+    changed = noisy.mask != plain.mask
+    band = ndimage.binary_dilation(plain.mask) & ~ndimage.binary_erosion(plain.mask)
+    assert changed.sum() > 0.05 * band.sum()                              # the boundary moved ...
+    assert not (changed & ~band).any()                                    # ... and nothing else did
+    assert ndimage.label(noisy.mask)[1] == 1                              # one lumen, without holes
+    np.testing.assert_array_equal(ndimage.binary_fill_holes(noisy.mask), noisy.mask)
+    trachea = p.tree.by_id()[p.tree.root]
+    ijk = np.round(world_to_voxel(noisy.affine, trachea.points[5:-5])).astype(int)
+    assert noisy.mask[tuple(ijk.T)].all()
+    for bad in (-0.1, 0.6, float("nan")):
+        with pytest.raises(InputError):
+            ct_resample(p, (0.6, 0.8, 0.8), segmentation_noise=bad)
+    levels = [ct_noise_for(s) for s in range(30)]
+    assert levels == [ct_noise_for(s) for s in range(30)] and all(0.1 <= v <= 0.3 for v in levels)
+    assert len(set(levels)) > 20                                         # it varies with the seed
+
+
 def test_phantom_cli_writes_a_ct_resampled_mask(tmp_path):
     from bronchopt.cli import main
 
     out = tmp_path / "ct.nii.gz"
     main(["phantom", "--seed", "3", "--generations", "3", "--out", str(out), "--ct-spacing", "0.6", "0.9", "0.9"])
     np.testing.assert_allclose(load_airway(out).spacing, [0.6, 0.9, 0.9], atol=1e-6)
+    rough = tmp_path / "rough.nii.gz"
+    main(["phantom", "--seed", "3", "--generations", "3", "--out", str(rough), "--ct-spacing", "0.6", "0.9", "0.9",
+          "--segmentation-noise", "0.2"])
+    a, b = load_airway(out).mask.sum(), load_airway(rough).mask.sum()
+    assert a != b and abs(b / a - 1.0) < 0.1                              # a rougher, not another, airway
+    assert main(["phantom", "--seed", "3", "--generations", "3", "--out", str(tmp_path / "x.nii.gz"),
+                 "--segmentation-noise", "0.2"]) == 2
+    assert main(["phantom", "--seed", "3", "--generations", "3", "--out", str(tmp_path / "y.nii.gz"), "--ct-spacing",
+                 "0.6", "0.9", "0.9", "--segmentation-noise", "0.9"]) == 2
+    assert not (tmp_path / "x.nii.gz").exists() and not (tmp_path / "y.nii.gz").exists()
 
 
 def test_ct_spacing_for_is_a_clinical_voxel_size_fixed_by_the_seed():

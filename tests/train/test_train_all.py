@@ -30,14 +30,19 @@ def test_tiny_train_all_makes_every_network_and_resumes(tmp_path, capsys):
     # the validation phantom is the last seed, never in the training data
     cfg = json.loads((out / "runs" / "pose" / "config.json").read_text())
     assert [c for d in cfg["data"] for c in d["cases"]] == ["p0"] and cfg["val"][0]["cases"] == ["p1"]
-    # the depth network alone also trains (and validates) on the phantoms' coarse-voxel copies
+    # the depth network alone also trains (and validates) on the phantoms' coarse-voxel copies, plain
+    # and with segmentation noise
     cfg = json.loads((out / "runs" / "depth" / "config.json").read_text())
-    assert [c for d in cfg["data"] for c in d["cases"]] == ["p0", "p0ct"]
-    assert [c for d in cfg["val"] for c in d["cases"]] == ["p1", "p1ct"]
+    assert [c for d in cfg["data"] for c in d["cases"]] == ["p0", "p0ct", "p0ctn"]
+    assert [c for d in cfg["val"] for c in d["cases"]] == ["p1", "p1ct", "p1ctn"]
+    from bronchopt.anatomy.io import load_airway
     from bronchopt.anatomy.phantom import ct_spacing_for
 
-    ct_case = json.loads((out / "cases" / "p0ct" / "case.json").read_text())
-    np.testing.assert_allclose(ct_case["spacing_mm"], ct_spacing_for(0), atol=1e-4)
+    for name in ("p0ct", "p0ctn"):
+        ct_case = json.loads((out / "cases" / name / "case.json").read_text())
+        np.testing.assert_allclose(ct_case["spacing_mm"], ct_spacing_for(0), atol=1e-4)
+    plain, noisy = (load_airway(out / "phantoms" / f"p0{g}.nii.gz").mask for g in ("ct", "ctn"))
+    assert plain.shape == noisy.shape and 0 < (plain != noisy).mean() < 0.05
 
     # the exports drive the pipeline and OffsetNet as shipped weights would
     from bronchopt.models.offsetnet import load_offsetnet
