@@ -71,7 +71,7 @@ import math
 import os
 import time
 from contextlib import AbstractContextManager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Literal, Mapping, Sequence, TypeVar, Union
 
@@ -118,7 +118,9 @@ class TrainConfig:
         decay_from: where the "linear" schedule starts to decay, as a share of all steps (0-1).
         grad_clip: clip the gradient's global norm to this value; None = no clipping.
         seed: seed of the initial weights (set by the task), the batch order and the augmentation.
-        amp: bfloat16 autocast for the forward pass (about 2x faster on CPUs with AMX/AVX512-BF16).
+        amp: bfloat16 autocast for the forward pass (about 2x faster on CPUs with AMX/AVX512-BF16);
+            on a CPU without them (`bf16_is_fast`) the run trains in float32 instead, since there the
+            emulated bfloat16 is about 10x slower (BENCHMARKS.md, "Session 7").
         threads: torch CPU threads per process.
         device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
         checkpoint_every: also write checkpoint.pt every this many steps (0 = at epoch ends only).
@@ -302,6 +304,14 @@ def _gather(obj: Any, world: int) -> list:
 
 # --- helpers ---------------------------------------------------------------------------------------
 
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bfloat16 autocast speeds training up on `device`: CUDA, or a CPU with AVX512-BF16 or
+    AMX. On an AVX2-only CPU (e.g. the 2-core AMD EPYC of session 7) it ran ~10x slower than float32."""
+    if device.type != "cpu":
+        return True
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 def _resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda was asked for, but torch sees no CUDA device.")
@@ -462,6 +472,8 @@ class _Run:
         if device.type == "cuda" and self.world > 1:
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
             torch.cuda.set_device(device)
+        if cfg.amp and not bf16_is_fast(device):
+            cfg = replace(cfg, amp=False)  # emulated bf16 would be ~10x slower: train in float32
         if n_train < cfg.batch_size * self.world:
             raise InputError(f"The training set has {n_train} sample(s), fewer than one batch of "
                              f"{cfg.batch_size} per process; use a smaller --batch or more data.")

@@ -228,3 +228,26 @@ def test_task_state_is_checkpointed_and_restored(tmp_path):
     resumed = _CountingTask()
     fit(toy_model(0), resumed, Toy(), None, cfg, tmp_path, config, resume=True, progress=False)
     assert resumed.seen == 10  # 3 restored + the 7 steps left of 2 epochs of 5
+
+
+class AutocastProbe(ToyTask):
+    """Records whether bf16 autocast was on in each loss call."""
+
+    def __init__(self) -> None:
+        self.seen: list[bool] = []
+
+    def loss(self, model, batch, generator):
+        self.seen.append(torch.is_autocast_enabled("cpu"))
+        return super().loss(model, batch, generator)
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_amp_runs_in_float32_where_bf16_would_be_emulated(tmp_path, monkeypatch, fast):
+    import bronchopt.train.loop as loop
+
+    assert loop.bf16_is_fast(torch.device("cuda")) is True      # the real check: only CPUs can lack it
+    monkeypatch.setattr(loop, "bf16_is_fast", lambda device: fast)
+    cfg = TrainConfig(epochs=1, batch_size=8, lr=1e-2, warmup_steps=2, amp=True, checkpoint_every=0, device="cpu")
+    task = AutocastProbe()
+    fit(toy_model(0), task, Toy(), Toy(16), cfg, tmp_path / "r", {"train": asdict(cfg)}, progress=False)
+    assert task.seen and set(task.seen) == {fast}
