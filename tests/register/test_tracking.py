@@ -61,7 +61,8 @@ def _line(case, n):
     return np.stack([look_along(torch.tensor(q), fwd).numpy() for q in p])
 
 
-def _run(case, camera, method, n=12, config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0)):
+def _run(case, camera, method, n=12,
+         config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0, axial_pull=0.0)):
     E = _line(case, n)
     rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
     return E, track_frames(lambda k: rgb, np.arange(n) / 10.0, E, case, camera, method, "fake", config)
@@ -94,7 +95,8 @@ def test_large_steps_are_refused(small_case, camera):
 def test_smoothing_pulls_towards_the_prior(small_case, camera):
     _, recs = _run(small_case, camera, _Shift(shift=1.0), n=3, config=TrackingConfig(smoothing="blend",
                                                                                      smoothing_gain=0.5,
-                                                                                     tracker_pull=0.0))
+                                                                                     tracker_pull=0.0,
+                                                                                     axial_pull=0.0))
     assert np.allclose(recs[1].pose[0, 3] - recs[1].prior[0, 3], 0.5)
 
 
@@ -175,7 +177,7 @@ def test_anchored_frames_drop_the_axial_correction(small_case, camera):
     side /= np.linalg.norm(side)
     direction = (axis + side) / np.sqrt(2)  # half along the airway, half across it
     _, recs = _run(small_case, camera, _Shift(shift=1.0, direction=direction), n=3,
-                   config=TrackingConfig(smoothing="none", tracker_pull=0.0))
+                   config=TrackingConfig(smoothing="none", tracker_pull=0.0, axial_pull=0.0))
     step0 = recs[0].pose[:3, 3] - recs[0].prior[:3, 3]
     assert abs(step0 @ axis) < 1e-9 and np.isclose(step0 @ side, 1 / np.sqrt(2))  # anchor: across only
     step1 = recs[1].pose[:3, 3] - recs[1].prior[:3, 3]
@@ -263,7 +265,8 @@ class _TurnWithJudge(_Shift):
 
 
 def test_the_loop_with_the_rotation_gate_keeps_the_trackers_rotation(small_case, camera):
-    cfg = dict(smoothing="none", anchor_axial_gain=1.0, rotation_gain=1.0, rotation_mean=None, tracker_pull=0.0)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, rotation_gain=1.0, rotation_mean=None, tracker_pull=0.0,
+               axial_pull=0.0)
     E, off = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4,
                   config=TrackingConfig(rotation_gate=None, **cfg))
     assert rotation_error_rad(off[-1].pose, E[-1]) > 0.1  # without the gate the turns accumulate
@@ -274,7 +277,7 @@ def test_the_loop_with_the_rotation_gate_keeps_the_trackers_rotation(small_case,
     assert np.allclose(recs[-1].pose[0, 3] - E[-1][0, 3], 0.3 * 4)  # the translation corrections stay
     # the default (session 4) keeps the tracker's rotation whatever the verifier says
     E, dflt = _run(small_case, camera, _TurnWithJudge(shift=0.3), n=4,
-                   config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0))
+                   config=TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0, axial_pull=0.0))
     assert all(rotation_error_rad(r.pose, e) < 1e-9 for r, e in zip(dflt, E))
 
 
@@ -337,7 +340,8 @@ class _AxialWithJudge(_Shift):
 
 
 def test_the_default_loop_undoes_an_axial_step_the_verifier_does_not_see(small_case, camera):
-    cfg = TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0)  # the default axial gate (0)
+    cfg = TrackingConfig(smoothing="none", anchor_axial_gain=1.0, tracker_pull=0.0,  # the default axial gate (0)
+                         axial_pull=0.0)
     m = _AxialWithJudge(small_case, observes_axis=False)
     _, blind = _run(small_case, camera, m, n=3, config=cfg)
     assert np.allclose(blind[0].pose[:3, 3] - blind[0].prior[:3, 3], m.axes.tangent(blind[0].prior[:3, 3]))
@@ -350,13 +354,38 @@ def test_the_default_loop_undoes_an_axial_step_the_verifier_does_not_see(small_c
 def test_tracker_pull_bounds_the_carried_correction(small_case, camera):
     # a method that moves every prior by 0.5 mm: without the pull the corrections pile up (0.5 mm a
     # frame); with a pull p towards the tracker the offset o_k = (1 - p)(o_{k-1} + s) settles at (1 - p) s / p
-    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=None, max_correction_mm=100.0)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=None, max_correction_mm=100.0,
+               axial_pull=0.0)
     E, free = _run(small_case, camera, _Shift(shift=0.5), n=14, config=TrackingConfig(tracker_pull=0.0, **cfg))
     assert np.isclose(free[-1].pose[0, 3] - E[-1][0, 3], 0.5 * 14)
     E, pulled = _run(small_case, camera, _Shift(shift=0.5), n=14, config=TrackingConfig(tracker_pull=0.5, **cfg))
     assert np.isclose(pulled[-1].pose[0, 3] - E[-1][0, 3], 0.5, atol=1e-3)
     with pytest.raises(ValueError):
         TrackingConfig(tracker_pull=1.5)
+
+
+def test_axial_pull_bounds_only_the_carried_correction_along_the_airway(small_case, camera):
+    # a method that moves every prior 0.1 mm along the airway and 0.1 mm across it: with `axial_pull` p
+    # the axial offset o_k = (1 - p)(o_{k-1} + s) settles at (1 - p) s / p; the offset across the axis
+    # still piles up (only `tracker_pull` bounds that)
+    from bronchopt.register.tracking import CenterlineAxes
+
+    E = _line(small_case, 14)
+    axes = CenterlineAxes(small_case.tree)
+    axis = axes.tangent(E[-1][:3, 3])                                   # where the offsets are compared
+    side = np.cross(axis, axes.tangent(E[0][:3, 3]))                   # across every tangent on the way
+    side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-6 else np.cross(axis, [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=None, max_correction_mm=100.0,
+               tracker_pull=0.0)
+    for p, axial_end in ((0.0, 0.1 * 14), (0.5, 0.1)):
+        E, recs = _run(small_case, camera, _Shift(shift=0.1, direction=axis + side), n=14,
+                       config=TrackingConfig(axial_pull=p, **cfg))
+        offset = recs[-1].pose[:3, 3] - E[-1][:3, 3]
+        assert abs(axes.tangent(recs[-1].pose[:3, 3]) @ axis) > 0.999      # still the same airway
+        assert np.isclose(offset @ axis, axial_end, atol=0.01)
+        assert np.isclose(offset @ side, 0.1 * 14, atol=0.01)
+    assert TrackingConfig().axial_pull == 0.05                          # the default (session 7)
 
 
 def test_unmeasured_lumen_projections_are_not_carried(small_case, camera):

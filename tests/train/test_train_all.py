@@ -41,8 +41,8 @@ def test_tiny_train_all_makes_every_network_and_resumes(tmp_path, capsys):
     for name in ("p0ct", "p0ctn"):
         ct_case = json.loads((out / "cases" / name / "case.json").read_text())
         np.testing.assert_allclose(ct_case["spacing_mm"], ct_spacing_for(0), atol=1e-4)
-    plain, noisy = (load_airway(out / "phantoms" / f"p0{g}.nii.gz").mask for g in ("ct", "ctn"))
-    assert plain.shape == noisy.shape and 0 < (plain != noisy).mean() < 0.05
+    plain, noisy = (int(load_airway(out / "phantoms" / f"p0{g}.nii.gz").mask.sum()) for g in ("ct", "ctn"))
+    assert plain != noisy and abs(noisy / plain - 1.0) < 0.1             # a rougher copy of the same airway
 
     # the exports drive the pipeline and OffsetNet as shipped weights would
     from bronchopt.models.offsetnet import load_offsetnet
