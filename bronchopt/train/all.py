@@ -54,7 +54,7 @@ from bronchopt import fileio
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 
-__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "add_train_all_parser", "SHIPPED_NAMES", "STAGES"]
+__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "build_phantom_data", "add_train_all_parser", "SHIPPED_NAMES", "STAGES"]
 
 # the stages in the order they run
 STAGES = ("data", "depth", "encoder", "encoder_untuned", "offsetnet", "pose", "pose_mlp", "pose_untuned",
@@ -131,6 +131,40 @@ TRAIN_ALL_PRESETS: dict[str, TrainAllPreset] = {
 }
 
 
+def build_phantom_data(out: str | Path, seed: int, copy: str, pairs: int, camera, phantom_config=None,
+                       workers: int = 2, progress: bool = True, look: str = "default", log=print,
+                       phantom=None) -> tuple[Path, object]:
+    """One training phantom's case and train-mode dataset, as `train all`'s data stage makes them.
+
+    `copy`: "" (the phantom itself, `pS`), "ct" (`ct_resample` at `ct_spacing_for(S)`, `pSct`) or "ctn"
+    (the same with `ct_noise_for(S)` segmentation noise, `pSctn`). Writes `out/phantoms/<name>.nii.gz`,
+    `out/cases/<name>/` and `out/data/<name>/` (default camera `camera`, `--seed S --appearance-seed S`,
+    look `look`); a finished case or dataset is kept. `phantom`: the seed's generated phantom if the
+    caller has it (it is generated otherwise, and only if needed). Returns (dataset folder, phantom or None).
+    """
+    from bronchopt.anatomy.phantom import PhantomConfig, ct_noise_for, ct_resample, ct_spacing_for, generate_phantom, write_phantom
+    from bronchopt.case import prepare_case
+    from bronchopt.dataset.writer import make_dataset
+
+    if copy not in ("", "ct", "ctn"):
+        raise InputError(f"a phantom copy is '', 'ct' or 'ctn', got {copy!r}.")
+    out = Path(out)
+    name = f"p{seed}{copy}"
+    case, ds = out / "cases" / name, out / "data" / name
+    if not (case / "case.json").is_file():
+        log(f"[train all] phantom {name}: generate and prepare")
+        phantom = phantom or generate_phantom(seed, phantom_config or PhantomConfig())
+        grid = phantom if not copy else ct_resample(phantom, ct_spacing_for(seed),
+                                                    ct_noise_for(seed) if copy == "ctn" else 0.0, seed)
+        nifti, _ = write_phantom(grid, out / "phantoms" / f"{name}.nii.gz")
+        prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
+    if not (ds / "dataset.json").is_file():
+        log(f"[train all] phantom {name}: train-mode dataset")
+        make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
+                     pairs_per_case=pairs, workers=workers, resume=ds.exists(), progress=progress, look=look)
+    return ds, phantom
+
+
 def _stage(log: dict, name: str, export: Path, run, progress_print, selected: frozenset | None = None) -> None:
     """Run `run()` unless `export` exists or `name` is not `selected` (None: all); record its seconds in
     `log`."""
@@ -158,10 +192,7 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     `stages` the names (of `STAGES`) to run, None = all.
     Returns train_all.json's content. Raises InputError on bad settings.
     """
-    from bronchopt.anatomy.phantom import (PhantomConfig, ct_noise_for, ct_resample, ct_spacing_for, generate_phantom,
-                                           write_phantom)
-    from bronchopt.case import prepare_case
-    from bronchopt.dataset.writer import make_dataset
+    from bronchopt.anatomy.phantom import PhantomConfig
     from bronchopt.models.encoder import BronchoEncoder, EncoderConfig, save_encoder
     from bronchopt.models.pose_mlp import PoseMLPConfig
     from bronchopt.models.pose_net import PoseNetConfig
@@ -200,25 +231,11 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
     def build_data() -> None:
         for i, seed in enumerate(preset.seeds):
             last = i == len(preset.seeds) - 1
-            phantom = None  # generated once per seed, for the phantom and its coarse copy
-            for name, pairs, spacing, noise in ((f"p{seed}", preset.pairs, None, 0.0),
-                                                (f"p{seed}ct", preset.ct_pairs, ct_spacing_for(seed), 0.0),
-                                                (f"p{seed}ctn", preset.ctn_pairs, ct_spacing_for(seed),
-                                                 ct_noise_for(seed))):
-                if not pairs:
-                    continue
-                case, ds = out / "cases" / name, out / "data" / name
-                if not (case / "case.json").is_file():
-                    log(f"[train all] phantom {name}: generate and prepare")
-                    phantom = phantom or generate_phantom(seed, phantom_config)
-                    nifti, _ = write_phantom(phantom if spacing is None else ct_resample(phantom, spacing, noise, seed),
-                                             out / "phantoms" / f"{name}.nii.gz")
-                    prepare_case(nifti, case, log=lambda _: None, overwrite=True)  # a half-written case is ours
-                if not (ds / "dataset.json").is_file():
-                    log(f"[train all] phantom {name}: train-mode dataset")
-                    make_dataset([case], ds, mode="train", seed=seed, appearance_seed=seed, camera=camera,
-                                 pairs_per_case=preset.val_pairs if last else pairs, workers=workers,
-                                 resume=ds.exists(), progress=progress, look=appearance)
+            phantom = None  # generated once per seed, for the phantom and its coarse copies
+            for copy, pairs in (("", preset.pairs), ("ct", preset.ct_pairs), ("ctn", preset.ctn_pairs)):
+                if pairs:
+                    _, phantom = build_phantom_data(out, seed, copy, preset.val_pairs if last else pairs, camera,
+                                                    phantom_config, workers, progress, appearance, log, phantom)
 
     if selected is None or "data" in selected:
         on_main(build_data)
