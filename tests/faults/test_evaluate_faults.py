@@ -62,7 +62,7 @@ class BadOnOne:
 class Slow:
     """`init`, slowly: `delay` s per pair, so that a signal lands mid-run."""
 
-    delay = 0.3
+    delay = 1.0  # 20 pairs on 2 workers take >= 10 s: the signal lands mid-run even on a loaded machine
 
     def register(self, frame, case, T_init, camera):
         time.sleep(Slow.delay)
@@ -184,7 +184,7 @@ def test_evaluate_interrupted_by_ctrl_c_then_resumed(ds, tmp_path):
         assert main(["evaluate", str(ds["bench"]), "--method", method, "--out", str(out), "--workers", "1",
                      "--figures", "0", "--resume"]) == 0
     finally:
-        Slow.delay = 0.3
+        Slow.delay = 1.0
     assert len(list(csv.DictReader(open(out / "pairs.csv")))) == DS_PAIRS and not (out / ".partial").exists()
 
 
