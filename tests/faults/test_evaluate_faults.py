@@ -62,7 +62,7 @@ class BadOnOne:
 class Slow:
     """`init`, slowly: `delay` s per pair, so that a signal lands mid-run."""
 
-    delay = 1.0  # 20 pairs on 2 workers take >= 10 s: the signal lands mid-run even on a loaded machine
+    delay = 0.3
 
     def register(self, frame, case, T_init, camera):
         time.sleep(Slow.delay)
@@ -139,10 +139,17 @@ def test_rerun_with_figures_0_leaves_no_stale_figures(ds, tmp_path):
 
 # --- signals ---------------------------------------------------------------------------------------
 
+def _restore_sigint() -> None:
+    # a shell starts a background job with SIGINT ignored, and the child would inherit that: the
+    # command must meet SIGINT as an interactive Ctrl-C does, however the test run was started
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(args):
     # A session of its own, so that SIGINT can go to its whole process group as Ctrl-C does.
     return subprocess.Popen([sys.executable, "-m", "bronchopt.cli", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_restore_sigint)
 
 
 def _wait_for(predicate, proc, timeout=90.0):
@@ -184,7 +191,7 @@ def test_evaluate_interrupted_by_ctrl_c_then_resumed(ds, tmp_path):
         assert main(["evaluate", str(ds["bench"]), "--method", method, "--out", str(out), "--workers", "1",
                      "--figures", "0", "--resume"]) == 0
     finally:
-        Slow.delay = 1.0
+        Slow.delay = 0.3
     assert len(list(csv.DictReader(open(out / "pairs.csv")))) == DS_PAIRS and not (out / ".partial").exists()
 
 
