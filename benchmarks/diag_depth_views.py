@@ -31,8 +31,9 @@ BANDS = (("narrow < 10 mm", 0.0, 10.0), ("mid 10-20", 10.0, 20.0), ("wide 20-40"
          ("deep > 40", 40.0, np.inf))
 
 
-def frame_rows(root: Path, est) -> list[dict]:
-    """One dict per distinct frame a pair uses: SI, p5 / p95 true depth (mm), the arrays for panels."""
+def frame_rows(root: Path, est, keep_arrays: bool = False) -> list[dict]:
+    """One dict per distinct frame a pair uses: SI, p5 / p95 true depth (mm); with `keep_arrays` also
+    the frame, the true and the estimated depth (for panels: ~0.8 MB a frame, so only when asked)."""
     ds = load_dataset(root)
     seen, rows = set(), []
     for pair in ds.pairs():
@@ -45,9 +46,11 @@ def frame_rows(root: Path, est) -> list[dict]:
         with torch.no_grad():
             d_p = est(torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0)[0].numpy()
         valid = np.isfinite(d_g) & (d_g > 0)
-        rows.append({"si": scale_invariant_log(d_p, d_g), "p5": float(np.percentile(d_g[valid], 5)),
-                     "p95": float(np.percentile(d_g[valid], 95)), "rgb": rgb, "d_g": d_g, "d_p": d_p,
-                     "name": f"{pair.case}_{pair.frame_id}"})
+        row = {"si": scale_invariant_log(d_p, d_g), "p5": float(np.percentile(d_g[valid], 5)),
+               "p95": float(np.percentile(d_g[valid], 95)), "name": f"{pair.case}_{pair.frame_id}"}
+        if keep_arrays:
+            row.update(rgb=rgb, d_g=d_g, d_p=d_p)
+        rows.append(row)
     return rows
 
 
@@ -90,7 +93,7 @@ def main() -> None:
     lines = machine_lines() + [f"depth net {args.depth_net}, tta {args.tta}", "",
                                "| set | view | frames | mean SI | median SI |", "|---|---|---|---|---|"]
     for root in args.sets:
-        rows = frame_rows(root, est)
+        rows = frame_rows(root, est, keep_arrays=args.save_worst is not None)
         lines.append(f"| {root} | all | {_stats([r['si'] for r in rows])} |")
         for name, lo, hi in BANDS:
             lines.append(f"| | {name} | {_stats([r['si'] for r in rows if lo <= r['p95'] < hi])} |")

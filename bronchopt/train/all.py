@@ -224,15 +224,15 @@ def train_all(out: str | Path, preset: TrainAllPreset = TRAIN_ALL_PRESETS["cpu"]
 
     # 1. phantoms, cases, datasets (rank 0; the others wait for them)
     t0 = time.perf_counter()
-    data = [out / "data" / f"p{seed}" for seed in preset.seeds]
-    ct_data = [out / "data" / f"p{seed}ct" for seed in preset.seeds] if preset.ct_pairs else []
-    ctn_data = [out / "data" / f"p{seed}ctn" for seed in preset.seeds] if preset.ctn_pairs else []
+    copies = (("", preset.pairs), ("ct", preset.ct_pairs), ("ctn", preset.ctn_pairs))  # `build_phantom_data`
+    data, ct_data, ctn_data = ([out / "data" / f"p{seed}{copy}" for seed in preset.seeds] if pairs else []
+                               for copy, pairs in copies)
 
     def build_data() -> None:
         for i, seed in enumerate(preset.seeds):
             last = i == len(preset.seeds) - 1
             phantom = None  # generated once per seed, for the phantom and its coarse copies
-            for copy, pairs in (("", preset.pairs), ("ct", preset.ct_pairs), ("ctn", preset.ctn_pairs)):
+            for copy, pairs in copies:
                 if pairs:
                     _, phantom = build_phantom_data(out, seed, copy, preset.val_pairs if last else pairs, camera,
                                                     phantom_config, workers, progress, appearance, log, phantom)

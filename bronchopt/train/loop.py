@@ -309,7 +309,8 @@ def bf16_is_fast(device: torch.device) -> bool:
     AMX. On an AVX2-only CPU (e.g. the 2-core AMD EPYC of session 7) it ran ~10x slower than float32."""
     if device.type != "cpu":
         return True
-    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # private in torch 2.13: absent = no
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def _resolve_device(name: str) -> torch.device:
