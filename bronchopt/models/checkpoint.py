@@ -25,7 +25,7 @@ from bronchopt.errors import InputError
 from bronchopt.fileio import atomic_path
 
 __all__ = ["WEIGHTS_DIR", "save_checkpoint", "read_torch_file", "load_checkpoint_file", "build_from_checkpoint",
-           "parameter_count"]
+           "interpolate_weights", "parameter_count"]
 
 M = TypeVar("M", bound=nn.Module)
 
@@ -88,6 +88,28 @@ def build_from_checkpoint(path: str | Path, fmt: str, what: str, how: str, build
         raise InputError(f"{path}: the checkpoint does not match the {what} architecture ({e}).") from None
     payload.pop("state_dict")
     return module.eval(), payload
+
+
+def interpolate_weights(base: dict, tuned: dict, alpha: float) -> dict:
+    """`(1 - alpha) * base + alpha * tuned` of two checkpoint payloads of one architecture (as
+    `load_checkpoint_file` returns them): every floating tensor of the state dict, BatchNorm's running
+    statistics included; integer tensors (BatchNorm's batch counter) are `base`'s. Pure.
+
+    This is WiSE-FT (Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022): when `tuned`
+    was fine-tuned from `base` on a shifted distribution, the interpolation tends to keep `base`'s
+    accuracy on its own distribution and much of `tuned`'s gain on the shift.
+
+    Raises:
+        InputError: `alpha` outside [0, 1], or the two payloads differ in format, config or tensor names.
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise InputError(f"the interpolation weight must be in [0, 1], got {alpha}.")
+    a, b = base["state_dict"], tuned["state_dict"]
+    if (base.get("format") != tuned.get("format") or base.get("config") != tuned.get("config")
+            or a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a)):
+        raise InputError("the two checkpoints are not of one architecture.")
+    return {k: torch.lerp(v.float(), b[k].float(), alpha) if v.is_floating_point() else v.clone()
+            for k, v in a.items()}
 
 
 def parameter_count(module: nn.Module) -> int:
