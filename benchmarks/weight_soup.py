@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/weight_soup.py BASE TUNED --alpha 0.25 --out FILE
 
 Writes `(1 - alpha) * BASE + alpha * TUNED` (`models.checkpoint.interpolate_weights`, WiSE-FT) as a
-depth-network checkpoint. The shipped `bronchopt/weights/depth_net.pt` is
-`weight_soup.py benchmarks/weights/depth_net_s5_ct3.pt benchmarks/weights/depth_net_s7_ctn.pt --alpha 0.25`
-(BENCHMARKS.md "Session 8"). It trains nothing and reads no evaluation case. Bad input: one sentence,
+depth-network checkpoint. Session 8's candidates were
+`weight_soup.py bronchopt/weights/depth_net.pt benchmarks/weights/depth_net_s7_ctn.pt --alpha A`
+(BENCHMARKS.md "Session 8"; none is shipped). It trains nothing and reads no evaluation case. Bad input: one sentence,
 exit 2, nothing written.
 """
 

@@ -1,4 +1,4 @@
-"""Weight interpolation of two checkpoints (WiSE-FT, the shipped depth network's last step) and its script."""
+"""Weight interpolation of two checkpoints (WiSE-FT, session 8's depth candidates) and its script."""
 
 from __future__ import annotations
 
