@@ -274,6 +274,8 @@ def preset(name: str, **overrides) -> CycleGANConfig:
 # --- the run and its command ---------------------------------------------------------------------------
 
 GENERATOR_FILE = "generator.pt"
+INVERSE_FILE = "generator_inverse.pt"
+"""G real -> rendered: translates real frames into the look the shipped networks were trained on."""
 
 
 def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str | Path,
@@ -284,7 +286,8 @@ def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str 
 
     Args:
         source, target: folders of frames (`frame_files`).
-        out: the run folder (the loop's files, then generator.pt: G rendered -> real, with its size).
+        out: the run folder (the loop's files, then generator.pt: G rendered -> real, with its size,
+            and generator_inverse.pt: G real -> rendered).
         config: the task's settings (`PRESETS`).
         seed: seed of the weights, batch order, flips and pools.
         threads, amp, device: the loop's CPU threads, bf16 autocast and device.
@@ -313,8 +316,9 @@ def train_cyclegan(source: list[str | Path], target: list[str | Path], out: str 
                   progress=progress, desc="train cyclegan")
     summary = {"frames": run_config["frames"], "steps": len(history.step_loss), "seconds": round(history.seconds, 1),
                "last_epoch": history.epochs[-1] if history.epochs else None}
-    save_generator(models["g_ab"], out / GENERATOR_FILE,
-                   meta={"size": config.size, "cyclegan": config.to_dict(), **summary})
+    for name, key, direction in ((GENERATOR_FILE, "g_ab", "rendered -> real"), (INVERSE_FILE, "g_ba", "real -> rendered")):
+        save_generator(models[key], out / name,
+                       meta={"size": config.size, "direction": direction, "cyclegan": config.to_dict(), **summary})
     return summary
 
 
@@ -350,4 +354,5 @@ def _run_train_cyclegan(args: argparse.Namespace) -> None:
     s = train_cyclegan(args.source, args.target, args.out, config, seed=args.seed, threads=args.threads,
                        amp=not args.no_amp, max_frames=args.max_frames, resume=args.resume, device=args.device)
     print(f"cyclegan {args.out}: {s['frames']['source']} source and {s['frames']['target']} target frames, "
-          f"{s['steps']} steps in {s['seconds'] / 60:.1f} min -> {args.out / GENERATOR_FILE}")
+          f"{s['steps']} steps in {s['seconds'] / 60:.1f} min -> {args.out / GENERATOR_FILE} "
+          f"(and its inverse, real -> rendered, {args.out / INVERSE_FILE})")

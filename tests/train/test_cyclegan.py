@@ -141,7 +141,7 @@ def test_train_cyclegan_tiny_end_to_end(tmp_path, capsys):
             "--threads", "1", "--no-amp"]
     assert main(argv) == 0
     assert "generator.pt" in capsys.readouterr().out
-    for name in ("generator.pt", "checkpoint.pt", "history.json", "config.json"):
+    for name in ("generator.pt", "generator_inverse.pt", "checkpoint.pt", "history.json", "config.json"):
         assert (run / name).is_file(), name
     history = json.loads((run / "history.json").read_text())
     assert len(history["epochs"]) == PRESETS["tiny"].total_epochs and "train_d" in history["epochs"][0]
@@ -153,6 +153,14 @@ def test_train_cyclegan_tiny_end_to_end(tmp_path, capsys):
     assert lrs[-1] < lrs[0]  # held, then the linear decay
     assert main(["translate", str(run / "generator.pt"), str(src), str(tmp_path / "out")]) == 0
     assert len(list((tmp_path / "out").glob("*.png"))) == 4
+    from bronchopt.models.cyclegan import load_generator
+
+    g_ab, ab = load_generator(run / "generator.pt")
+    g_ba, ba = load_generator(run / "generator_inverse.pt")
+    assert (ab["meta"]["direction"], ba["meta"]["direction"]) == ("rendered -> real", "real -> rendered")
+    assert any(not torch.equal(p, q) for p, q in zip(g_ab.state_dict().values(), g_ba.state_dict().values()))
+    assert main(["translate", str(run / "generator_inverse.pt"), str(tgt), str(tmp_path / "back")]) == 0
+    assert len(list((tmp_path / "back").glob("*.png"))) == 4
     assert main(["train", "cyclegan", "--source", str(tmp_path / "none"), "--target", str(tgt), "--out",
                  str(tmp_path / "r2"), "--preset", "tiny"]) == 2
 
