@@ -2,11 +2,13 @@
 keep the anatomy? (issue 11)
 
     .venv/bin/python benchmarks/bench_style.py --generator out/gan/run/generator.pt \
-        [--bench out/atm/bench_default] [--target out/atm/bench_two_led] [--frames 96]
+        [--bench out/atm/bench_default] [--target out/atm/bench_two_led] [--frames 96] [--inverse]
 
 The generator was trained on procedural phantoms only (source: default-look renders, target: renders
-of a held-out look); here it translates ATM_001 benchmark frames under the training look. For the
-clean, the translated and the target-look frames of the same poses:
+of a held-out look); here it translates ATM_001 benchmark frames under the training look. With
+`--inverse` the generator is `generator_inverse.pt` (real -> rendered) and it translates the
+target-look frames back towards the training look; the KID is then to the training-look frames. For
+the clean, the translated and the target-look frames of the same poses:
 - the shipped depth network's mean SI / DS against the true depth (structure kept = SI not worse);
 - the structure term `losses.gan.structure_loss` to the clean frame (0 = the same edges);
 - KID (kernel inception distance with the shipped encoder's CLS descriptor in place of Inception
@@ -55,6 +57,8 @@ def main() -> None:
     ap.add_argument("--bench", type=Path, default=REPO / "out" / "atm" / "bench_default")
     ap.add_argument("--target", type=Path, default=REPO / "out" / "atm" / "bench_two_led")
     ap.add_argument("--frames", type=int, default=96)
+    ap.add_argument("--inverse", action="store_true",
+                    help="translate the target-look frames with generator_inverse.pt (KID to the training look)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "style.txt")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -64,14 +68,17 @@ def main() -> None:
     pairs = clean_ds.pairs()
     pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, args.frames).round().astype(int)]
     case, tcase = clean_ds.cases[pairs[0].case], target_ds.cases[pairs[0].case]
-    sets = {"clean (training look)": [], "translated": [], "target look": []}
+    translated = "target look translated back" if args.inverse else "translated"
+    sets = {"clean (training look)": [], translated: [], "target look": []}
+    reference = "clean (training look)" if args.inverse else "target look"
     depths = []
     with torch.no_grad():
         for p in pairs:
             x = rgb_to_tensor(case.image(p.frame_id))[None]
+            y = rgb_to_tensor(tcase.image(p.frame_id))[None]
             sets["clean (training look)"].append(x)
-            sets["translated"].append(translate(generator, x, size))
-            sets["target look"].append(rgb_to_tensor(tcase.image(p.frame_id))[None])
+            sets[translated].append(translate(generator, y if args.inverse else x, size))
+            sets["target look"].append(y)
             depths.append(case.depth(p.frame_id))
         feats = {n: torch.nn.functional.normalize(enc(rgb_to_input(resize_rgb(torch.cat(v), 128))).cls_token, dim=-1)
                  for n, v in sets.items()}
@@ -81,13 +88,14 @@ def main() -> None:
             ds = [depth_similarity(est(x)[0].numpy(), d) for x, d in zip(images, depths)]
             st = float(structure_loss(torch.cat(sets["clean (training look)"]), torch.cat(images)))
             rows.append((name, float(np.nanmean(si)), float(np.nanmean(ds)), st,
-                         100 * kid(feats[name], feats["target look"])))
+                         100 * kid(feats[name], feats[reference])))
     lines = machine_lines() + [
         f"generator: {args.generator}; frames: {len(pairs)} of {args.bench} and the same poses of {args.target}", "",
-        f"    {'frames':<24}{'depth SI':>10}{'depth DS':>10}{'structure':>11}{'KID x100 to target':>20}",
+        f"    {'frames':<30}{'depth SI':>10}{'depth DS':>10}{'structure':>11}{'KID x100 to ' + reference:>36}",
     ]
-    lines += [f"    {n:<24}{si:10.4f}{ds:10.3f}{st:11.4f}{k:20.3f}" for n, si, ds, st, k in rows]
-    lines += ["", "KID to the target look of the target-look frames themselves is ~0 by construction (the same set)."]
+    lines += [f"    {n:<30}{si:10.4f}{ds:10.3f}{st:11.4f}{k:36.3f}" for n, si, ds, st, k in rows]
+    lines += ["", f"KID to the {reference} of those frames themselves is ~0 by construction (the same set); "
+              "structure = losses.gan.structure_loss to the clean training-look frame."]
     write_results("\n".join(lines) + "\n", args.out)
 
 
