@@ -4,6 +4,8 @@
         .venv/bin/bronchopt evaluate DATASET --method candidates:diffrend_best --out RESULTS
     BRONCHOPT_WEIGHTS_DIR=DIR PYTHONPATH=benchmarks \
         .venv/bin/bronchopt evaluate DATASET --method candidates:bronchopt --out RESULTS
+    BRONCHOPT_DEPTH_NET=PATH PYTHONPATH=benchmarks \
+        .venv/bin/bronchopt track SEQ --method candidates:track_refiner --out RESULTS
 
 `BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_DEPTH_TTA`: its
 test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`); `BRONCHOPT_MAX_SCORE`: the
@@ -11,7 +13,7 @@ verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_REL
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the head's own). Everything else is the shipped
-`diffrend-best` / `bronchopt`.
+`diffrend-best` / `bronchopt` / `track-refiner`.
 """
 
 from __future__ import annotations
@@ -51,3 +53,11 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     return pipeline.shipped_pipeline(**pipeline.VARIANTS["bronchopt"], weights=weights, verifier=_verifier(),
                                      pose_steps=None if steps is None else int(steps))
+
+
+def track_refiner() -> DiffRendMethod:
+    """`track-refiner` (the tracking default) with the environment's depth network (see the module docstring)."""
+    from bronchopt.register.refiner import RefinerConfig
+    from bronchopt.register.tracking import TRACK_REFINER
+
+    return DiffRendMethod(RefinerConfig(**TRACK_REFINER), depth="estimate", estimator=_estimator())
