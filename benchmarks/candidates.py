@@ -57,7 +57,6 @@ def bronchopt() -> pipeline.BronchOptPipeline:
 
 def track_refiner() -> DiffRendMethod:
     """`track-refiner` (the tracking default) with the environment's depth network (see the module docstring)."""
-    from bronchopt.register.refiner import RefinerConfig
-    from bronchopt.register.tracking import TRACK_REFINER
+    from bronchopt.register.tracking import track_refiner as shipped_track_refiner
 
-    return DiffRendMethod(RefinerConfig(**TRACK_REFINER), depth="estimate", estimator=_estimator())
+    return shipped_track_refiner(estimator=_estimator())

@@ -507,14 +507,15 @@ TRACK_REFINER = dict(start_angles_rad=(), sizes=(24, 64), steps=(4, 4))
 """`RefinerConfig` settings of `track-refiner` (the rest are the refiner's defaults)."""
 
 
-def track_refiner(**overrides):
+def track_refiner(estimator=None, **overrides):
     """`track-refiner`: the DiffRend refiner on the estimated depth from a single start (the prior);
+    `estimator`: a `DepthEstimator` other than the shipped network (None: the shipped one);
     `overrides`: `RefinerConfig` fields that replace `TRACK_REFINER`'s (benchmarks).
 
     The one place the tracking default is built; adapt it here when the refiner's API changes."""
     from bronchopt.register.diffrend import DiffRendMethod
     from bronchopt.register.refiner import RefinerConfig
 
-    return DiffRendMethod(RefinerConfig(**{**TRACK_REFINER, **overrides}), depth="estimate")
+    return DiffRendMethod(RefinerConfig(**{**TRACK_REFINER, **overrides}), depth="estimate", estimator=estimator)
 
 

@@ -35,14 +35,16 @@ def test_tiny_train_all_makes_every_network_and_resumes(tmp_path, capsys):
     cfg = json.loads((out / "runs" / "depth" / "config.json").read_text())
     assert [c for d in cfg["data"] for c in d["cases"]] == ["p0", "p0ct", "p0ctn"]
     assert [c for d in cfg["val"] for c in d["cases"]] == ["p1", "p1ct", "p1ctn"]
-    from bronchopt.anatomy.io import load_airway
+    import nibabel as nib
     from bronchopt.anatomy.phantom import ct_spacing_for
 
     for name in ("p0ct", "p0ctn"):
         ct_case = json.loads((out / "cases" / name / "case.json").read_text())
         np.testing.assert_allclose(ct_case["spacing_mm"], ct_spacing_for(0), atol=1e-4)
-    plain, noisy = (int(load_airway(out / "phantoms" / f"p0{g}.nii.gz").mask.sum()) for g in ("ct", "ctn"))
-    assert plain != noisy and abs(noisy / plain - 1.0) < 0.1             # a rougher copy of the same airway
+    # the written masks themselves (load_airway crops each to its own bounding box): the same grid, the
+    # boundary roughened by a few per cent of the lumen's voxels
+    plain, noisy = (np.asarray(nib.load(out / "phantoms" / f"p0{g}.nii.gz").dataobj) > 0 for g in ("ct", "ctn"))
+    assert plain.shape == noisy.shape and 0 < (plain != noisy).sum() / plain.sum() < 0.1
 
     # the exports drive the pipeline and OffsetNet as shipped weights would
     from bronchopt.models.offsetnet import load_offsetnet
