@@ -8,7 +8,9 @@
         .venv/bin/bronchopt track SEQ --method candidates:track_refiner --out RESULTS
 
 `BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_DEPTH_TTA`: its
-test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`); `BRONCHOPT_MAX_SCORE`: the
+test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`);
+`BRONCHOPT_DEPTH_ENSEMBLE`: instead, a `DepthEnsemble` written `PATH:K,K+PATH:K,K` (each network with
+its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shipped network); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
@@ -38,6 +40,15 @@ def _verifier() -> VerifierConfig:
 
 def _estimator():
     """The environment's depth network and test-time augmentation (see the module docstring)."""
+    ensemble = os.environ.get("BRONCHOPT_DEPTH_ENSEMBLE")
+    if ensemble:
+        from bronchopt.models.depth_net import DepthEnsemble, DepthNetEstimator, load_depth_net
+
+        members = []
+        for part in ensemble.split("+"):
+            path, _, ks = part.rpartition(":")
+            members.append(DepthNetEstimator(load_depth_net(path or None), elements=tuple(int(k) for k in ks.split(","))))
+        return DepthEnsemble(members)
     tta = os.environ.get("BRONCHOPT_DEPTH_TTA")
     return load_depth_estimator(os.environ.get("BRONCHOPT_DEPTH_NET") or None, None if tta is None else int(tta))
 

@@ -190,11 +190,14 @@ class DepthNetEstimator:
             flips / quarter turns of the image are turned back and averaged (`tta` times the cost).
     """
 
-    def __init__(self, net: DepthNet, tta: int = 1) -> None:
+    def __init__(self, net: DepthNet, tta: int = 1, elements: tuple[int, ...] | None = None) -> None:
         if tta not in TTA_ELEMENTS:
             raise ValueError(f"tta must be one of {sorted(TTA_ELEMENTS)}, got {tta!r}")
+        if elements is not None and (not elements or any(k not in range(8) for k in elements)):
+            raise ValueError(f"elements must be a non-empty tuple of dihedral indices 0-7, got {elements!r}")
         self.net = net.eval()
-        self.tta = tta
+        self.tta = tta if elements is None else len(elements)
+        self.elements = TTA_ELEMENTS[tta] if elements is None else tuple(elements)
 
     @property
     def device(self) -> torch.device:
@@ -212,13 +215,53 @@ class DepthNetEstimator:
         """
         if rgb.ndim != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
-        H, W = rgb.shape[-2:]
+        z = resize_map(self.log_depth(rgb), rgb.shape[-2:])
+        return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
+
+    @torch.no_grad()
+    def log_depth(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, h, w) log-depth (any additive constant) at the network's size,
+        on its device: the mean over `elements` of the predictions for the transformed images, each
+        turned back."""
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
         # one batch of every transformed image; each prediction turned back, then their mean
-        ks, B = TTA_ELEMENTS[self.tta], x.shape[0]
+        ks, B = self.elements, x.shape[0]
         zk = self.net(torch.cat([dihedral(x, k) for k in ks])).log_depth
-        z = torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
-        z = resize_map(z, (H, W))
+        return torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
+
+
+class DepthEnsemble:
+    """A `DepthEstimator` that averages the log-depths of several `DepthNetEstimator`s (each with its
+    own test-time elements), weighted by their numbers of elements: two networks that split the four
+    quarter turns cost what one network with `tta` 4 costs.
+
+    Args:
+        members: the estimators (networks of the same input size).
+    """
+
+    def __init__(self, members: list[DepthNetEstimator]) -> None:
+        if not members:
+            raise ValueError("a DepthEnsemble needs at least one member")
+        self.members = list(members)
+
+    @property
+    def tta(self) -> int:
+        return sum(m.tta for m in self.members)
+
+    @property
+    def device(self) -> torch.device:
+        return self.members[0].device
+
+    @torch.no_grad()
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
+        """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
+        n = sum(len(m.elements) for m in self.members)
+        z = sum(len(m.elements) * m.log_depth(rgb).to(self.device) for m in self.members) / n
+        z = resize_map(z, rgb.shape[-2:])
         return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
 
 

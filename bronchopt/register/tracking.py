@@ -179,6 +179,17 @@ class TrackingConfig:
     biased steps along a tube cannot pile up there (0: off, the default until session 6). 0.05 chosen
     in session 7's round 4 (BENCHMARKS.md), the rule putting "never worse than the tracker" first: on 25
     new phantom cells it was worse than the tracker on none (0: one) at +0.06 mm on the clean cells."""
+    fusion_sigma_mm: float | None = None
+    """information-weighted fusion of a frame's camera centre with its prior (`fuse_translation`),
+    on registered frames that are not anchored, after the gates: the prior's centre is taken as
+    known to this standard deviation (mm) along every axis, and the frame's measurement to the
+    inverse of its score's curvature (`fusion_temperature`); each direction keeps the share of the
+    step that its information supports, so that a depth estimate biased along a direction the
+    frame hardly observes (along and across a straight, wide tube) moves the centre little. None: off."""
+    fusion_temperature: float = 1.0
+    """(with `fusion_sigma_mm`) the score's noise, as a multiple of the frame's residual (the score of
+    the registered pose): the measurement's information is `H / (temperature * residual)`, H the
+    score's Hessian in the camera centre."""
     lumen_carry: bool = False
     """True (sessions 2-3): the pose moved into the lumen (`lumen_margin_mm`) is what the next frame's
     prior is composed from, so every projection of a frame that nothing measured becomes part of the
@@ -215,6 +226,10 @@ class TrackingConfig:
             raise ValueError(f"rotation_mean must be >= 1 or None, got {self.rotation_mean}")
         if self.axial_probe_mm is not None and not self.axial_probe_mm > 0:
             raise ValueError(f"axial_probe_mm must be > 0 or None, got {self.axial_probe_mm}")
+        if self.fusion_sigma_mm is not None and not self.fusion_sigma_mm > 0:
+            raise ValueError(f"fusion_sigma_mm must be > 0 or None, got {self.fusion_sigma_mm}")
+        if not self.fusion_temperature > 0:
+            raise ValueError(f"fusion_temperature must be > 0, got {self.fusion_temperature}")
         for name in ("rotation_gate", "axial_gate"):
             v = getattr(self, name)
             if v is not None and not v >= 0:
@@ -367,6 +382,51 @@ def gate_correction(T_reg: np.ndarray, T_prior: np.ndarray, judge: Callable[[np.
     return pose.copy(), keep_rot and not forced, keep_ax
 
 
+def score_hessian(T: np.ndarray, judge: Callable[[np.ndarray], np.ndarray], h_mm: float = 1.0) -> tuple[np.ndarray, float]:
+    """The verifier's score at pose T (4, 4) and its Hessian (3, 3) in the camera centre (world mm,
+    per mm^2), by central differences of step `h_mm` along the world axes (one batch of 19 poses;
+    the rotation is T's). Returns (H, score at T)."""
+    T = np.asarray(T, dtype=np.float64)
+    E = np.eye(3)
+    offsets = [np.zeros(3)] + [s * h_mm * E[i] for i in range(3) for s in (1.0, -1.0)]
+    pairs = [(i, j) for i in range(3) for j in range(i + 1, 3)]
+    offsets += [h_mm * (a * E[i] + b * E[j]) for i, j in pairs for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+    C = np.repeat(T[None], len(offsets), 0)
+    C[:, :3, 3] += np.stack(offsets)
+    s = np.asarray(judge(C), dtype=np.float64)
+    H = np.zeros((3, 3))
+    for i in range(3):
+        H[i, i] = (s[1 + 2 * i] + s[2 + 2 * i] - 2 * s[0]) / h_mm ** 2
+    for n, (i, j) in enumerate(pairs):
+        pp, pm, mp, mm = s[7 + 4 * n: 11 + 4 * n]
+        H[i, j] = H[j, i] = (pp - pm - mp + mm) / (4 * h_mm ** 2)
+    return H, float(s[0])
+
+
+def fuse_translation(T_reg: np.ndarray, T_prior: np.ndarray, H: np.ndarray, residual: float,
+                     sigma_mm: float, temperature: float = 1.0) -> np.ndarray:
+    """T_reg (4, 4) whose camera centre is the information-weighted fusion of its own and T_prior's:
+
+        c = c_prior + (I_v + I_p)^-1 I_v (c_reg - c_prior),   I_v = H+ / (temperature * residual),
+        I_p = I / sigma_mm^2
+
+    H (3, 3): the score's Hessian at T_reg in the camera centre (`score_hessian`), made positive
+    semi-definite (H+: negative curvatures set to 0); `residual`: T_reg's score (the scale of the
+    score's noise). A direction the score does not curve along keeps the prior's position; one it
+    curves along sharply keeps the registration's. A non-finite H or residual keeps the prior's centre."""
+    T = np.array(T_reg, dtype=np.float64)
+    c_p = np.asarray(T_prior, dtype=np.float64)[:3, 3]
+    H = np.asarray(H, dtype=np.float64)
+    if not (np.isfinite(H).all() and math.isfinite(residual)):
+        T[:3, 3] = c_p
+        return T
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    I_v = (V * np.clip(w, 0.0, None)) @ V.T / (temperature * max(residual, 1e-9))
+    I_p = np.eye(3) / sigma_mm ** 2
+    T[:3, 3] = c_p + np.linalg.solve(I_v + I_p, I_v @ (T[:3, 3] - c_p))
+    return T
+
+
 def _implausible(T: np.ndarray, E: np.ndarray, config: TrackingConfig) -> bool:
     """Whether pose T is further from the tracker pose E than the tracker's error budget allows."""
     return translation_error_mm(T, E) > config.max_correction_mm or rotation_error_rad(T, E) > config.max_correction_rad
@@ -448,6 +508,11 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
             pose, _, _ = gate_correction(result.pose, prior, judge, axis, config.rotation_gate,
                                          config.axial_gate if axis is not None else None, config.axial_probe_mm)
             result = replace(result, pose=pose)
+        if (config.fusion_sigma_mm is not None and judge is not None and not anchored
+                and not np.array_equal(result.pose, prior)):
+            H, residual = score_hessian(result.pose, judge)
+            result = replace(result, pose=fuse_translation(result.pose, prior, H, residual, config.fusion_sigma_mm,
+                                                           config.fusion_temperature))
         t3 = time.perf_counter()
         if anchored:
             measured = 0

@@ -119,3 +119,24 @@ def test_test_time_augmentation_averages_the_turned_back_predictions():
     assert DepthNetEstimator(net).tta == 1 and load_depth_estimator(tta=4).tta == 4
     with pytest.raises(ValueError):
         DepthNetEstimator(net, tta=3)
+
+
+def test_an_ensemble_weighs_its_members_by_their_elements():
+    from bronchopt.models.depth_net import DepthEnsemble
+
+    torch.manual_seed(0)
+    a, b = DepthNet(SMALL).eval(), DepthNet(SMALL).eval()
+    rgb = torch.rand(2, 3, 32, 32)
+    # one network split over the quarter turns is that network with tta 4
+    split = DepthEnsemble([DepthNetEstimator(a, elements=(0, 2)), DepthNetEstimator(a, elements=(1, 3))])
+    assert torch.allclose(split(rgb), DepthNetEstimator(a, tta=4)(rgb), atol=1e-5) and split.tta == 4
+    # two networks: the log-depth is the element-weighted mean of theirs (3 : 1 here)
+    ens = DepthEnsemble([DepthNetEstimator(a, elements=(0, 1, 2)), DepthNetEstimator(b, elements=(3,))])
+    with torch.no_grad():
+        z = (3 * DepthNetEstimator(a, elements=(0, 1, 2)).log_depth(rgb) + DepthNetEstimator(b, elements=(3,)).log_depth(rgb)) / 4
+    assert torch.allclose(ens(rgb), torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)), atol=1e-5)
+    assert not torch.allclose(ens(rgb), DepthNetEstimator(a, tta=4)(rgb), atol=1e-3)
+    with pytest.raises(ValueError):
+        DepthNetEstimator(a, elements=(8,))
+    with pytest.raises(ValueError):
+        DepthEnsemble([])

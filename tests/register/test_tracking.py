@@ -434,3 +434,49 @@ def test_the_two_sided_axial_test_keeps_only_a_pinned_position():
     assert not keep_ax
     with pytest.raises(ValueError):
         TrackingConfig(axial_probe_mm=0.0)
+
+
+def test_score_hessian_of_a_quadratic_score():
+    from bronchopt.register.tracking import score_hessian
+
+    A = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, -0.3], [0.0, -0.3, 0.2]])
+    c0 = np.array([1.0, -2.0, 0.5])
+    T = _pose([0.1, 0.2, 0.0], c0 + [0.3, 0.0, -0.2])
+
+    def judge(P):
+        d = np.asarray(P)[:, :3, 3] - c0
+        return 0.01 + 0.5 * np.einsum("ni,ij,nj->n", d, A, d)
+
+    H, s = score_hessian(T, judge)
+    assert np.allclose(H, A, atol=1e-9) and np.isclose(s, judge(T[None])[0])
+
+
+def test_fusion_keeps_the_observed_directions_and_the_priors_elsewhere():
+    from bronchopt.register.tracking import fuse_translation
+
+    prior, reg = _pose([0, 0, 0], [0, 0, 0]), _pose([0, 0.05, 0], [1.0, 1.0, 1.0])
+    H = np.diag([1e6, 0.0, -3.0])  # x sharply observed, y flat, z curved the wrong way (not observed)
+    T = fuse_translation(reg, prior, H, residual=0.01, sigma_mm=2.0)
+    assert np.allclose(T[:3, 3], [1.0, 0.0, 0.0], atol=1e-4) and np.allclose(T[:3, :3], reg[:3, :3])
+    # equal information: half-way; a larger prior sigma leans to the registration
+    half = fuse_translation(reg, prior, np.eye(3) * 0.25 * 0.01, residual=0.01, sigma_mm=2.0)
+    assert np.allclose(half[:3, 3], [0.5, 0.5, 0.5])
+    loose = fuse_translation(reg, prior, np.eye(3) * 0.25 * 0.01, residual=0.01, sigma_mm=20.0)
+    assert np.all(loose[:3, 3] > 0.99)
+    assert np.allclose(fuse_translation(reg, prior, np.full((3, 3), np.nan), 0.01, 2.0)[:3, 3], 0.0)
+    with pytest.raises(ValueError):
+        TrackingConfig(fusion_sigma_mm=0.0)
+
+
+def test_the_loop_with_fusion_damps_an_unobserved_step(small_case, camera):
+    class FlatJudge(_Shift):  # moves every prior 0.5 mm; its verifier's score does not see the step
+        def judge(self):
+            return lambda P: np.full(len(P), 0.01)
+
+    cfg = dict(smoothing="none", anchor_axial_gain=1.0, lumen_margin_mm=None, max_correction_mm=100.0,
+               tracker_pull=0.0, axial_pull=0.0, axial_gate=None, rotation_gate=None, register_hz=None)
+    E, free = _run(small_case, camera, FlatJudge(shift=0.5), n=6, config=TrackingConfig(**cfg))
+    assert np.isclose(free[-1].pose[0, 3] - E[-1][0, 3], 0.5 * 6)
+    # with fusion a flat score is no measurement: only the anchor's step stays
+    E, fused = _run(small_case, camera, FlatJudge(shift=0.5), n=6, config=TrackingConfig(fusion_sigma_mm=2.0, **cfg))
+    assert np.isclose(fused[-1].pose[0, 3] - E[-1][0, 3], 0.5, atol=1e-6)
