@@ -38,17 +38,22 @@ def _verifier() -> VerifierConfig:
     return VerifierConfig(**changes)
 
 
+def ensemble_from_spec(spec: str):
+    """A `DepthEnsemble` from `PATH:K,K+PATH:K,K` (an empty PATH: the shipped network)."""
+    from bronchopt.models.depth_net import DepthEnsemble, DepthNetEstimator, load_depth_net
+
+    members = []
+    for part in spec.split("+"):
+        path, _, ks = part.rpartition(":")
+        members.append(DepthNetEstimator(load_depth_net(path or None), elements=tuple(int(k) for k in ks.split(","))))
+    return DepthEnsemble(members)
+
+
 def _estimator():
     """The environment's depth network and test-time augmentation (see the module docstring)."""
     ensemble = os.environ.get("BRONCHOPT_DEPTH_ENSEMBLE")
     if ensemble:
-        from bronchopt.models.depth_net import DepthEnsemble, DepthNetEstimator, load_depth_net
-
-        members = []
-        for part in ensemble.split("+"):
-            path, _, ks = part.rpartition(":")
-            members.append(DepthNetEstimator(load_depth_net(path or None), elements=tuple(int(k) for k in ks.split(","))))
-        return DepthEnsemble(members)
+        return ensemble_from_spec(ensemble)
     tta = os.environ.get("BRONCHOPT_DEPTH_TTA")
     return load_depth_estimator(os.environ.get("BRONCHOPT_DEPTH_NET") or None, None if tta is None else int(tta))
 

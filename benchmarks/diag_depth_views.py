@@ -87,10 +87,18 @@ def main() -> None:
     ap.add_argument("--tta", type=int, default=DEFAULT_TTA)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/depth_views.txt"))
     ap.add_argument("--save-worst", type=Path, default=None)
+    ap.add_argument("--ensemble", default=None, metavar="SPEC",
+                    help="instead of --depth-net / --tta, a DepthEnsemble `PATH:K,K+PATH:K,K` (candidates.py)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    est = load_depth_estimator(args.depth_net, tta=args.tta)
-    lines = machine_lines() + [f"depth net {args.depth_net}, tta {args.tta}", "",
+    if args.ensemble:
+        from candidates import ensemble_from_spec
+
+        est = ensemble_from_spec(args.ensemble)
+    else:
+        est = load_depth_estimator(args.depth_net, tta=args.tta)
+    source = f"ensemble {args.ensemble}" if args.ensemble else f"depth net {args.depth_net}, tta {args.tta}"
+    lines = machine_lines() + [source, "",
                                "| set | view | frames | mean SI | median SI |", "|---|---|---|---|---|"]
     for root in args.sets:
         rows = frame_rows(root, est, keep_arrays=args.save_worst is not None)

@@ -48,7 +48,7 @@ def tangent(seq, parts, estimators: dict) -> None:
         C = np.repeat(G[None], len(S), 0)
         C[:, :3, 3] += S[:, None] * a
         for n, e in estimators.items():
-            best[n].append(S[np.argmin(parts.verifier.score(C, Evidence(_depth(seq, k, e), G), seq.camera))])
+            best[n].append(float(S[np.argmin(parts.verifier.score(C, Evidence(_depth(seq, k, e), G), seq.camera))]))
     for n, v in best.items():
         print(f"  {n:<8} best shift along the tangent per frame (mm) {v}")
 
