@@ -9,14 +9,18 @@ Any object with this contract is a depth estimator (`DepthEstimator`):
 The depth is z-depth along the optical axis (DESIGN §3) up to an unknown positive factor per image: a
 larger value is farther. It is computed without gradient and does not edit its input.
 
-The shipped estimator is `DepthNet`, a small U-Net (about 0.9 M parameters) trained on rendered
-phantom frames only (`bronchopt train depth`). It works at `DepthNetConfig.size` (128 x 128): a frame
-of another size is resized in (bilinear, antialiased; a non-square frame is stretched) and the
-log-depth resized back. The network predicts log-depth up to a shift; the estimator removes each
-image's mean log-depth and returns `exp`, so its output has geometric mean 1 over the image.
+The shipped estimator (`SHIPPED_ENSEMBLE`) is two `DepthNet`s, small U-Nets (about 0.9 M parameters
+each) trained on rendered phantom frames only (`bronchopt train depth`): `depth_net.pt`, best on exact
+surfaces, and `depth_net_noisy.pt`, its fine-tune on phantoms whose coarse voxel copies have a noisy
+boundary as real segmentations do. They share the four quarter turns of the test-time augmentation
+(`DepthEnsemble`), so the pair costs what one network with TTA 4 costs. Each network works at
+`DepthNetConfig.size` (128 x 128): a frame of another size is resized in (bilinear, antialiased; a
+non-square frame is stretched) and the log-depth resized back. The network predicts log-depth up to a
+shift; the estimator removes each image's mean log-depth and returns `exp`, so its output has
+geometric mean 1 over the image.
 
     from bronchopt.models.depth_net import load_depth_estimator
-    estimate = load_depth_estimator()            # the shipped checkpoint, CPU, eval mode
+    estimate = load_depth_estimator()            # the shipped estimator, CPU, eval mode
     d_e = estimate(rgb)                          # (B, H, W) relative depth
 
 Another estimator plugs in by being such a callable, e.g. a MiDaS-like network, which predicts
@@ -52,14 +56,19 @@ __all__ = [
     "DepthNet",
     "DepthNetOutput",
     "DepthNetEstimator",
+    "DepthEnsemble",
     "load_depth_estimator",
+    "shipped_depth_files",
     "save_depth_net",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
+    "NOISY_CHECKPOINT",
+    "SHIPPED_ENSEMBLE",
     "CHECKPOINT_FORMAT",
 ]
 
 SHIPPED_CHECKPOINT = WEIGHTS_DIR / "depth_net.pt"
+NOISY_CHECKPOINT = WEIGHTS_DIR / "depth_net_noisy.pt"
 CHECKPOINT_FORMAT = "bronchopt-depth-net/1"
 
 
@@ -284,15 +293,35 @@ def load_depth_net(path: str | Path | None = None) -> DepthNet:
     return net
 
 
+SHIPPED_ENSEMBLE: tuple[tuple[Path, tuple[int, ...]], ...] = ((SHIPPED_CHECKPOINT, (0, 2)), (NOISY_CHECKPOINT, (1, 3)))
+"""The shipped estimator: each network with its dihedral elements (`images.dihedral`: 0 and 2 are the
+image and its half turn, 1 and 3 the quarter turns). Chosen on phantoms only (BENCHMARKS.md "Session 9:
+two depth networks as one estimator"): `diffrend-best` over six seeds of three phantom groups, 720
+pairs each, against `depth_net.pt` alone with TTA 4: noisy coarse voxels 0.896 / 0.1260 -> 0.843 /
+0.1227 mm / rad, coarse voxels +0.025 mm / +0.0047 rad, 0.5 mm surfaces +0.031 mm / +0.0003 rad, the
+share made worse 2.4 / 2.4 / 2.6 %. `bronchopt train all --ship` replaces `depth_net.pt` only;
+`depth_net_noisy.pt` is a fine-tune (`bronchopt train depth --init`, BENCHMARKS.md "Session 7:
+segmentation noise")."""
+
+
+def shipped_depth_files() -> list[Path]:
+    """The weight files of the shipped estimator (`SHIPPED_ENSEMBLE`), for provenance."""
+    return [path for path, _ in SHIPPED_ENSEMBLE]
+
+
 def load_depth_estimator(path: str | Path | None = None, tta: int | None = None) -> DepthEstimator:
-    """Load a `DepthNet` checkpoint as a `DepthEstimator` (CPU, eval mode, no gradient).
+    """Load a depth estimator (CPU, eval mode, no gradient).
 
     Args:
         path: a file written by `save_depth_net` (e.g. `RUN_DIR/depth_net.pt` of `bronchopt train
-            depth`); None = the checkpoint shipped in `bronchopt/weights/depth_net.pt`.
-        tta: test-time augmentation (`DepthNetEstimator`); None = `DEFAULT_TTA`.
+            depth`), loaded as one `DepthNetEstimator`; None = the shipped estimator
+            (`SHIPPED_ENSEMBLE`, a `DepthEnsemble` of the two files in `bronchopt/weights/`).
+        tta: test-time augmentation of a single network (`DepthNetEstimator`); None = `DEFAULT_TTA`.
+            Given with `path` None, the shipped `depth_net.pt` alone with this augmentation.
     Raises:
-        InputError: the file is missing or is not a depth-network checkpoint.
+        InputError: a file is missing or is not a depth-network checkpoint.
     """
+    if path is None and tta is None:
+        return DepthEnsemble([DepthNetEstimator(load_depth_net(p), elements=ks) for p, ks in SHIPPED_ENSEMBLE])
     return DepthNetEstimator(load_depth_net(path), DEFAULT_TTA if tta is None else tta)
 
