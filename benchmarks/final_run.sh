@@ -2,7 +2,7 @@
 # One run of every ATM_001 figure on the merged code (evaluation only; nothing is chosen here).
 #   benchmarks/final_run.sh WORK        (WORK holds ATM_001/ and the bench_<look>/ datasets, or gets them)
 # 1. registration x look matrix and depth SI (bench_appearance.py), 2. blank frames, 3. Table 3 on the
-# 240 pairs, 4. the tracking acceptance runs (seed 5, with and without --divergence 3), 5. the summary.
+# 240 pairs, 4. the summary (the tracking acceptance runs are separate: `bronchopt simulate-sequence`, `track`).
 set -euo pipefail
 WORK=${1:?usage: final_run.sh WORK}
 PY=.venv/bin/python

@@ -9,7 +9,7 @@ Any object with this contract is a depth estimator (`DepthEstimator`):
 The depth is z-depth along the optical axis (DESIGN §3) up to an unknown positive factor per image: a
 larger value is farther. It is computed without gradient and does not edit its input.
 
-The shipped estimator (`SHIPPED_ENSEMBLE`) is two `DepthNet`s, small U-Nets (about 0.9 M parameters
+The shipped estimator (`SHIPPED_ELEMENTS`) is two `DepthNet`s, small U-Nets (about 0.9 M parameters
 each) trained on rendered phantom frames only (`bronchopt train depth`): `depth_net.pt`, best on exact
 surfaces, and `depth_net_noisy.pt`, its fine-tune on phantoms whose coarse voxel copies have a noisy
 boundary as real segmentations do. They share the four quarter turns of the test-time augmentation
@@ -63,7 +63,7 @@ __all__ = [
     "parameter_count",
     "SHIPPED_CHECKPOINT",
     "NOISY_CHECKPOINT",
-    "SHIPPED_ENSEMBLE",
+    "SHIPPED_ELEMENTS",
     "CHECKPOINT_FORMAT",
 ]
 
@@ -293,9 +293,10 @@ def load_depth_net(path: str | Path | None = None) -> DepthNet:
     return net
 
 
-SHIPPED_ENSEMBLE: tuple[tuple[Path, tuple[int, ...]], ...] = ((SHIPPED_CHECKPOINT, (0, 2)), (NOISY_CHECKPOINT, (1, 3)))
-"""The shipped estimator: each network with its dihedral elements (`images.dihedral`: 0 and 2 are the
-image and its half turn, 1 and 3 the quarter turns). Chosen on phantoms only (BENCHMARKS.md "Session 9:
+SHIPPED_ELEMENTS: tuple[tuple[int, ...], ...] = ((0, 2), (1, 3))
+"""The shipped estimator: `depth_net.pt` and `depth_net_noisy.pt` (`shipped_depth_files`), each with
+its dihedral elements (`images.dihedral`: 0 and 2 are the image and its half turn, 1 and 3 the
+quarter turns). Chosen on phantoms only (BENCHMARKS.md "Session 9:
 two depth networks as one estimator"): `diffrend-best` over six seeds of three phantom groups, 720
 pairs each, against `depth_net.pt` alone with TTA 4: noisy coarse voxels 0.896 / 0.1260 -> 0.843 /
 0.1227 mm / rad, coarse voxels +0.025 mm / +0.0047 rad, 0.5 mm surfaces +0.031 mm / +0.0003 rad, the
@@ -305,8 +306,8 @@ segmentation noise")."""
 
 
 def shipped_depth_files() -> list[Path]:
-    """The weight files of the shipped estimator (`SHIPPED_ENSEMBLE`), for provenance."""
-    return [path for path, _ in SHIPPED_ENSEMBLE]
+    """The weight files of the shipped estimator, in the order of `SHIPPED_ELEMENTS` (provenance)."""
+    return [SHIPPED_CHECKPOINT, NOISY_CHECKPOINT]
 
 
 def load_depth_estimator(path: str | Path | None = None, tta: int | None = None) -> DepthEstimator:
@@ -315,13 +316,14 @@ def load_depth_estimator(path: str | Path | None = None, tta: int | None = None)
     Args:
         path: a file written by `save_depth_net` (e.g. `RUN_DIR/depth_net.pt` of `bronchopt train
             depth`), loaded as one `DepthNetEstimator`; None = the shipped estimator
-            (`SHIPPED_ENSEMBLE`, a `DepthEnsemble` of the two files in `bronchopt/weights/`).
+            (`SHIPPED_ELEMENTS`, a `DepthEnsemble` of the two files in `bronchopt/weights/`).
         tta: test-time augmentation of a single network (`DepthNetEstimator`); None = `DEFAULT_TTA`.
             Given with `path` None, the shipped `depth_net.pt` alone with this augmentation.
     Raises:
         InputError: a file is missing or is not a depth-network checkpoint.
     """
     if path is None and tta is None:
-        return DepthEnsemble([DepthNetEstimator(load_depth_net(p), elements=ks) for p, ks in SHIPPED_ENSEMBLE])
+        return DepthEnsemble([DepthNetEstimator(load_depth_net(p), elements=ks)
+                              for p, ks in zip(shipped_depth_files(), SHIPPED_ELEMENTS)])
     return DepthNetEstimator(load_depth_net(path), DEFAULT_TTA if tta is None else tta)
 

@@ -79,7 +79,7 @@ def test_bad_checkpoints(tmp_path):
 
 
 def test_shipped_checkpoint(shipped):
-    from bronchopt.models.depth_net import NOISY_CHECKPOINT, SHIPPED_ENSEMBLE, DepthEnsemble, shipped_depth_files
+    from bronchopt.models.depth_net import NOISY_CHECKPOINT, SHIPPED_ELEMENTS, DepthEnsemble, shipped_depth_files
 
     for path in (SHIPPED_CHECKPOINT, NOISY_CHECKPOINT):
         assert path.is_file() and path.stat().st_size <= 5 * 1024 * 1024
@@ -88,7 +88,7 @@ def test_shipped_checkpoint(shipped):
     # the shipped estimator: the two networks sharing the four quarter turns (the cost of TTA 4)
     assert isinstance(shipped, DepthEstimator) and isinstance(shipped, DepthEnsemble) and shipped.tta == DEFAULT_TTA
     assert sorted(k for m in shipped.members for k in m.elements) == [0, 1, 2, 3]
-    assert [m.elements for m in shipped.members] == [ks for _, ks in SHIPPED_ENSEMBLE]
+    assert tuple(m.elements for m in shipped.members) == SHIPPED_ELEMENTS
     for m in shipped.members:
         assert not m.net.training and m.device.type == "cpu"
         assert all(not p.requires_grad or p.grad is None for p in m.net.parameters())
