@@ -1,13 +1,14 @@
 """Tracking variants on whole sequences, one line each (issue 10, session 9; phantoms choose).
 
     .venv/bin/python benchmarks/bench_track_fusion.py --sequences SEQ [SEQ ...] [--frames N]
-        [--net shipped|ctn] [--ramp SI] --variants VARIANT [VARIANT ...]
+        [--net shipped|ct3|ctn] [--ramp SI] --variants VARIANT [VARIANT ...]
 
 A VARIANT is `base` or comma-separated `key=JSON` overrides: `T.<field>` a `TrackingConfig` field
 (e.g. `T.fusion_sigma_mm=2.0`), `H.<field>` a `HypothesisConfig` field (`H.on=1` for the defaults)
 that turns the centerline hypotheses on, anything else a `RefinerConfig` field of `track-refiner`
-(e.g. `prior_rot=1000,prior_levels="all"`). `--net ctn`: the noise-trained
-`benchmarks/weights/depth_net_s7_ctn.pt` (not shipped); `--ramp SI`: the estimate under session 6's
+(e.g. `prior_rot=1000,prior_levels="all"`). `--net`: the package's estimator (`shipped`), `depth_net.pt`
+alone (`ct3`, the shipped estimator until session 9, which the session-9 screen used) or the
+noise-trained `benchmarks/weights/depth_net_s7_ctn.pt` (`ctn`); `--ramp SI`: the estimate under session 6's
 ramp-shaped `NoisyDepth` (grid 2, seed 0). One torch thread. Per line: ATE RMSE (the tracker's),
 max, mean rotation error, branch rate, mean axial error along the true optical axis, the RMSE of the
 three thirds of the frames, seconds. Session 9's raw rows are quoted in BENCHMARKS.md.
@@ -59,11 +60,14 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", required=True)
     ap.add_argument("--variants", nargs="+", required=True)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    ap.add_argument("--net", choices=("shipped", "ctn"), default="shipped")
+    ap.add_argument("--net", choices=("shipped", "ct3", "ctn"), default="shipped",
+                    help="shipped: the package's estimator (since session 9 the ensemble); ct3: depth_net.pt "
+                         "alone with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network")
     ap.add_argument("--ramp", type=float, default=0.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    base = load_depth_estimator(CTN if args.net == "ctn" else None)
+    base = {"shipped": lambda: load_depth_estimator(), "ct3": lambda: load_depth_estimator(tta=4),
+            "ctn": lambda: load_depth_estimator(CTN)}[args.net]()
     for seq_dir in args.sequences:
         seq = read_sequence(seq_dir)
         case = seq.case()
