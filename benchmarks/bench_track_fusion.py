@@ -29,12 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from noisy_depth import NoisyDepth  # noqa: E402
 
 from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
-from bronchopt.models.depth_net import load_depth_estimator  # noqa: E402
+from bronchopt.models.depth_net import NOISY_CHECKPOINT, load_depth_estimator  # noqa: E402
 from bronchopt.register.hypotheses import HypothesisConfig  # noqa: E402
 from bronchopt.register.tracking import TrackingConfig, track_frames, track_refiner  # noqa: E402
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 
-CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"
+CTN = NOISY_CHECKPOINT  # session 7's ctn (benchmarks/weights/depth_net_s7_ctn.pt), shipped since session 9
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict | None]:

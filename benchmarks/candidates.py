@@ -40,13 +40,10 @@ def _verifier() -> VerifierConfig:
 
 def ensemble_from_spec(spec: str):
     """A `DepthEnsemble` from `PATH:K,K+PATH:K,K` (an empty PATH: the shipped network)."""
-    from bronchopt.models.depth_net import DepthEnsemble, DepthNetEstimator, load_depth_net
+    from bronchopt.models.depth_net import depth_ensemble
 
-    members = []
-    for part in spec.split("+"):
-        path, _, ks = part.rpartition(":")
-        members.append(DepthNetEstimator(load_depth_net(path or None), elements=tuple(int(k) for k in ks.split(","))))
-    return DepthEnsemble(members)
+    parts = [part.rpartition(":") for part in spec.split("+")]
+    return depth_ensemble([(path or None, tuple(int(k) for k in ks.split(","))) for path, _, ks in parts])
 
 
 def _estimator():

@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/diag_track_evidence.py tangent|grid|search SEQ [SEQ ...]
 
 On every tenth of a simulated sequence's first 100 frames (the trachea), the verifier's score (the
-tracking refiner's settings) under the true depth, the shipped network's estimate and the
-noise-trained `benchmarks/weights/depth_net_s7_ctn.pt` (not shipped):
+tracking refiner's settings) under the true depth, ct3's estimate (`depth_net.pt` alone with TTA 4, the
+shipped estimator until session 9) and the noise-trained ctn alone (`depth_net_noisy.pt`, a member of
+the shipped ensemble since session 9):
 - `tangent`: the true pose shifted along the centerline tangent, -10 ... +10 mm; each frame's best shift;
 - `grid`: camera centres on a grid around the truth (camera x, y -6 ... 6 mm, z -10 ... 4 mm), with the
   true and with the tracker's rotation; the lowest point and its score against the truth's;
@@ -23,7 +24,7 @@ import torch
 
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import load_depth_estimator
+from bronchopt.models.depth_net import NOISY_CHECKPOINT, load_depth_estimator
 from bronchopt.register.base import Frame
 from bronchopt.register.diffrend import VARIANTS, CaseParts, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig
@@ -31,7 +32,7 @@ from bronchopt.register.tracking import TRACK_REFINER, CenterlineAxes, track_ref
 from bronchopt.register.verify import Evidence, VerifierConfig
 from bronchopt.sequence.io import read_sequence
 
-CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"
+CTN = NOISY_CHECKPOINT  # session 7's ctn (benchmarks/weights/depth_net_s7_ctn.pt), shipped since session 9
 
 
 def _depth(seq, k: int, estimator) -> np.ndarray:
@@ -98,7 +99,7 @@ def main(argv: list[str]) -> None:
         raise SystemExit(2)
     torch.set_num_threads(2)
     ctn = load_depth_estimator(CTN)
-    estimators = {"true": None, "shipped": load_depth_estimator(), "ctn": ctn}
+    estimators = {"true": None, "ct3": load_depth_estimator(tta=4), "ctn": ctn}
     for seq_dir in argv[1:]:
         seq = read_sequence(seq_dir)
         print(f"{seq_dir} ({argv[0]})")

@@ -57,6 +57,7 @@ __all__ = [
     "DepthNetOutput",
     "DepthNetEstimator",
     "DepthEnsemble",
+    "depth_ensemble",
     "load_depth_estimator",
     "shipped_depth_files",
     "save_depth_net",
@@ -222,18 +223,14 @@ class DepthNetEstimator:
 
         Runs on the network's device and returns on the input's device, in float32.
         """
-        if rgb.ndim != 4 or rgb.shape[1] != 3:
-            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
-        z = resize_map(self.log_depth(rgb), rgb.shape[-2:])
-        return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
+        return _relative_depth(self.log_depth(rgb), rgb)
 
     @torch.no_grad()
     def log_depth(self, rgb: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, h, w) log-depth (any additive constant) at the network's size,
         on its device: the mean over `elements` of the predictions for the transformed images, each
         turned back."""
-        if rgb.ndim != 4 or rgb.shape[1] != 3:
-            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
+        _check_rgb(rgb)
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
         # one batch of every transformed image; each prediction turned back, then their mean
         ks, B = self.elements, x.shape[0]
@@ -266,12 +263,30 @@ class DepthEnsemble:
     @torch.no_grad()
     def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
         """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
-        if rgb.ndim != 4 or rgb.shape[1] != 3:
-            raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
         n = sum(len(m.elements) for m in self.members)
-        z = sum(len(m.elements) * m.log_depth(rgb).to(self.device) for m in self.members) / n
-        z = resize_map(z, rgb.shape[-2:])
-        return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
+        return _relative_depth(sum(len(m.elements) * m.log_depth(rgb).to(self.device) for m in self.members) / n, rgb)
+
+
+def _check_rgb(rgb: torch.Tensor) -> None:
+    if rgb.ndim != 4 or rgb.shape[1] != 3:
+        raise ValueError(f"rgb must be (B, 3, H, W), got shape {tuple(rgb.shape)}")
+
+
+def _relative_depth(z: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+    """A log-depth `z (B, h, w)` resized to `rgb (B, 3, H, W)`'s size, as positive relative depth with
+    geometric mean 1 per image, on rgb's device."""
+    z = resize_map(z, rgb.shape[-2:])
+    return torch.exp(z - z.mean(dim=(-2, -1), keepdim=True)).to(rgb.device)
+
+
+def depth_ensemble(members: list[tuple[str | Path | None, tuple[int, ...]]]) -> "DepthEnsemble":
+    """A `DepthEnsemble` of checkpoints, each `(path, dihedral elements)`; a path None is the shipped
+    `depth_net.pt` (`load_depth_net`).
+
+    Raises:
+        InputError: a file is missing or is not a depth-network checkpoint.
+    """
+    return DepthEnsemble([DepthNetEstimator(load_depth_net(path), elements=tuple(ks)) for path, ks in members])
 
 
 def save_depth_net(net: DepthNet, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
@@ -323,7 +338,6 @@ def load_depth_estimator(path: str | Path | None = None, tta: int | None = None)
         InputError: a file is missing or is not a depth-network checkpoint.
     """
     if path is None and tta is None:
-        return DepthEnsemble([DepthNetEstimator(load_depth_net(p), elements=ks)
-                              for p, ks in zip(shipped_depth_files(), SHIPPED_ELEMENTS)])
+        return depth_ensemble(list(zip(shipped_depth_files(), SHIPPED_ELEMENTS)))
     return DepthNetEstimator(load_depth_net(path), DEFAULT_TTA if tta is None else tta)
 

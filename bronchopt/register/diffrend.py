@@ -47,7 +47,7 @@ DepthEstimator = Callable[[torch.Tensor], torch.Tensor]
 
 class DepthSource:
     """The depth a frame offers the refiner and the verifier: the monocular `estimate` from its RGB
-    (the packaged depth network unless given an estimator, loaded on first use) or, for an oracle,
+    (the packaged depth estimator unless given an estimator, loaded on first use) or, for an oracle,
     its `oracle` true depth.
 
     Args:
@@ -63,7 +63,7 @@ class DepthSource:
         self._loaded_shipped = False
 
     def weights(self) -> list[str]:
-        """The weight files this source loads (the packaged network's, unless given an estimator)."""
+        """The weight files this source loads (the packaged estimator's, unless given an estimator)."""
         from bronchopt.models.depth_net import shipped_depth_files
 
         shipped = self.kind == "estimate" and (self._estimator is None or self._loaded_shipped)
@@ -71,7 +71,7 @@ class DepthSource:
 
     def tta(self) -> int | None:
         """The estimator's test-time augmentation (`models.depth_net.TTA_ELEMENTS`), for provenance:
-        the packaged default when the packaged network is (to be) loaded; None for the oracle or an
+        the packaged default when the packaged estimator is (to be) loaded; None for the oracle or an
         estimator that does not say."""
         if self.kind != "estimate":
             return None
