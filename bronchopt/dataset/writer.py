@@ -372,10 +372,16 @@ def _run_tasks(tasks: list[_Task], job: _CaseJob, config: DatasetConfig, workers
     ctx = pool_context(preload=[__name__])
     out = []
     chunk = max(1, min(8, len(tasks) // (4 * workers)))
-    with quiet_pool(ctx, min(workers, len(tasks)), _init_worker, args) as pool:
-        for record in pool.imap(_render_frame, tasks, chunksize=chunk):
-            out.append(record)
-            bar.update(1)
+    try:
+        with quiet_pool(ctx, min(workers, len(tasks)), _init_worker, args) as pool:
+            for record in pool.imap(_render_frame, tasks, chunksize=chunk):
+                out.append(record)
+                bar.update(1)
+    except BaseException:
+        # The pool's workers are killed where they stand (and joined) on the way out, so one may leave
+        # the temporary file it was writing; none of them can write once the pool is gone.
+        _remove_temporaries(job.out)
+        raise
     return out
 
 
