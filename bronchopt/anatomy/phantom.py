@@ -29,7 +29,10 @@ axis); its translation is the world position of voxel (0, 0, 0)'s centre, the vo
 
 Branches are gently curved quadratic Bézier curves whose chord points along the rule-given
 direction (angles are measured between chords), with a small smooth, zero-mean radius modulation
-along each branch (wall irregularity), so a branch's mean radius is its nominal one.
+along each branch (wall irregularity), so a branch's mean radius is its nominal one. Optionally the
+trachea and the main bronchi are not round tubes: an oval cross-section and cartilage rings (ridges
+across the wall every few mm, none on the membranous posterior wall), as a real CT segmentation shows
+them (`PhantomConfig.cartilage_ring_mm`, `large_airway_ovality`; off by default).
 """
 
 from __future__ import annotations
@@ -113,6 +116,16 @@ class PhantomConfig:
     """Largest Bézier control-point offset as a fraction of the branch length (0 = straight)."""
     wall_irregularity: float = 0.04
     """Peak relative amplitude of the smooth radius modulation along each branch."""
+    cartilage_ring_mm: float = 0.0
+    """Height of the cartilage rings on the trachea and the main bronchi (0: a smooth wall): ridges
+    across the wall every `cartilage_ring_period_mm`, around all of it but the membranous posterior
+    wall. Each of those branches draws U(0.5, 1) times this height."""
+    cartilage_ring_period_mm: tuple[float, float] = (3.5, 5.0)
+    """Range the spacing of the cartilage rings is drawn from."""
+    large_airway_ovality: float = 0.0
+    """Peak relative amplitude of the second and third harmonics of the trachea's and main bronchi's
+    cross-section (0: round; ATM_001's trachea measures about 0.075 and 0.05). Each draws U(0.5, 1)
+    times this, at a random angle."""
     clearance_mm: float = 1.0
     """Extra gap required between non-adjacent branches beyond the sum of their radii."""
     margin_mm: float = 4.0
@@ -160,7 +173,8 @@ class PhantomConfig:
                      "sample_spacing_mm"):
             positive(name)
         for name in ("lung_centre_below_carina_mm", "r_jitter", "length_jitter", "angle_jitter_deg", "plane_rotation_jitter_deg",
-                     "curvature", "wall_irregularity", "clearance_mm", "lung_medial_gap_mm"):
+                     "curvature", "wall_irregularity", "clearance_mm", "lung_medial_gap_mm",
+                     "cartilage_ring_mm", "large_airway_ovality"):
             non_negative(name)
         if not (isinstance(self.generations, int) and not isinstance(self.generations, bool)
                 and 1 <= self.generations <= 12):
@@ -176,6 +190,8 @@ class PhantomConfig:
             raise InputError(f"PhantomConfig.length_jitter must be below 1, got {self.length_jitter!r}.")
         if self.curvature > 0.5 or self.wall_irregularity > 0.3:
             raise InputError("PhantomConfig.curvature must be at most 0.5 and wall_irregularity at most 0.3.")
+        if self.cartilage_ring_mm > 2.0 or self.large_airway_ovality > 0.2:
+            raise InputError("PhantomConfig.cartilage_ring_mm must be at most 2 mm and large_airway_ovality at most 0.2.")
         interval("trachea_diameter_mm")
         interval("trachea_length_mm")
         interval("r_range", 0.0, 0.5)
@@ -185,6 +201,7 @@ class PhantomConfig:
         interval("right_upper_lobe_r_range", 0.0, 0.5)
         interval("left_upper_lobe_r_range", 0.0, 0.5)
         interval("upper_lobe_angle_deg", 0.0, 150.0)
+        interval("cartilage_ring_period_mm", 1.0, 20.0, open_low=False)
         interval("lobar_length_to_diameter")
         interval("right_main_length_to_diameter")
         interval("left_main_length_to_diameter")
@@ -550,8 +567,72 @@ class _Grower:
 # rasterisation
 
 
-def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Union of tapered capsules along every branch's polyline -> (mask, affine)."""
+@dataclass(frozen=True)
+class _WallShape:
+    """The wall of a large airway that is not a round tube: an oval cross-section and cartilage rings
+    (`PhantomConfig.cartilage_ring_mm`, `large_airway_ovality`)."""
+
+    e1: np.ndarray  # (N, 3) unit, perpendicular to the branch at each point, towards its posterior wall
+    s: np.ndarray  # (N,) arc length at each point, mm
+    ring_mm: float  # ridge height, peak to trough
+    period_mm: float
+    phase: float
+    harmonics: tuple[tuple[int, float, float], ...]  # (order, relative amplitude, angle rad)
+
+    def radius(self, r0: np.ndarray, s: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Wall radius (mm) at nominal radius `r0` (mm), arc length `s` (mm) and angle `theta` (rad,
+        0 = posterior); all broadcast."""
+        shape = 1.0
+        for order, amp, angle in self.harmonics:
+            shape = shape + amp * np.cos(order * (theta - angle))
+        # A ridge profile with zero mean along the branch, so the mean radius stays the nominal one;
+        # the rings stand into the lumen, and the membranous wall (within ~50° of posterior) has none.
+        ring = ((1.0 + np.cos(2 * math.pi * s / self.period_mm + self.phase)) / 2.0) ** 3 - 5.0 / 16.0
+        sector = 0.5 * (1.0 + np.tanh((0.6 - np.cos(theta)) / 0.12))
+        return r0 * shape - self.ring_mm * ring * sector
+
+    @property
+    def reach(self) -> float:
+        """How far (relative, and mm) the wall can stand outside the nominal radius: (factor, mm)."""
+        return 1.0 + sum(a for _, a, _ in self.harmonics), self.ring_mm * 5.0 / 16.0
+
+
+def _wall_shapes(grown: list[_Grown], config: PhantomConfig, seed: int) -> dict[int, _WallShape]:
+    """The trachea's and main bronchi's wall shapes, drawn from their own stream of the seed (the tree
+    itself is the same with and without them)."""
+    if config.cartilage_ring_mm == 0.0 and config.large_airway_ovality == 0.0:
+        return {}
+    rng = np.random.default_rng([seed, 0x7269_6E67])
+    posterior = np.array([0.0, -1.0, 0.0])
+    shapes = {}
+    for b in grown:
+        if b.generation > 1:
+            continue
+        tangent = np.gradient(b.points, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+        e1 = posterior[None, :] - (tangent @ posterior)[:, None] * tangent
+        norm = np.linalg.norm(e1, axis=1, keepdims=True)
+        if float(norm.min()) < 0.3:  # a branch that runs anteroposteriorly: any perpendicular will do
+            e1 = np.stack([_perpendicular_basis(t)[0] for t in tangent])
+        else:
+            e1 = e1 / norm
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(b.points, axis=0), axis=1))]
+        ov = config.large_airway_ovality
+        shapes[b.id] = _WallShape(
+            e1=e1, s=s, ring_mm=float(rng.uniform(0.5, 1.0) * config.cartilage_ring_mm),
+            period_mm=float(rng.uniform(*config.cartilage_ring_period_mm)),
+            phase=float(rng.uniform(0.0, 2 * math.pi)),
+            harmonics=((2, float(rng.uniform(0.5, 1.0) * ov), float(rng.uniform(0.0, math.pi))),
+                       (3, float(rng.uniform(0.5, 1.0) * ov), float(rng.uniform(0.0, 2 * math.pi / 3)))),
+        )
+    return shapes
+
+
+def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: float,
+               walls: dict[int, _WallShape] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Union of tapered capsules along every branch's polyline -> (mask, affine). A branch in `walls`
+    is a tube of that wall shape instead, its pieces overlapping by a voxel, with round end caps."""
+    walls = walls or {}
     lo = np.min([np.min(b.points - b.radius.max(), axis=0) for b in branches], axis=0) - margin
     hi = np.max([np.max(b.points + b.radius.max(), axis=0) for b in branches], axis=0) + margin
     shape = tuple(int(v) for v in np.ceil((hi - lo) / voxel).astype(int) + 1)
@@ -566,8 +647,12 @@ def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: flo
         stride = max(1, int(round(min(0.5 * b.radius.min(), 2.0) / spacing)))
         idx = np.unique(np.r_[np.arange(0, len(b.points), stride), len(b.points) - 1])
         pts, rad = b.points[idx], b.radius[idx]
-        for a, c, ra, rc in zip(pts[:-1], pts[1:], rad[:-1], rad[1:]):
+        wall = walls.get(b.id)
+        for k, (a, c, ra, rc) in enumerate(zip(pts[:-1], pts[1:], rad[:-1], rad[1:])):
             rmax = max(ra, rc)
+            if wall is not None:
+                factor, extra = wall.reach
+                rmax = rmax * factor + extra + voxel
             box_lo = np.maximum(np.floor((np.minimum(a, c) - rmax - lo) / voxel).astype(int), 0)
             box_hi = np.minimum(np.ceil((np.maximum(a, c) + rmax - lo) / voxel).astype(int) + 1, shape)
             gx = axes[0][box_lo[0]:box_hi[0], None, None] - a[0]
@@ -575,11 +660,43 @@ def _rasterise(branches: list[_Grown], voxel: float, margin: float, spacing: flo
             gz = axes[2][None, None, box_lo[2]:box_hi[2]] - a[2]
             u = c - a
             uu = float(u @ u)
-            t = np.clip((gx * u[0] + gy * u[1] + gz * u[2]) / uu, 0.0, 1.0)
-            dist2 = (gx - t * u[0]) ** 2 + (gy - t * u[1]) ** 2 + (gz - t * u[2]) ** 2
-            inside = dist2 <= (ra + t * (rc - ra)) ** 2
+            t_raw = (gx * u[0] + gy * u[1] + gz * u[2]) / uu
+            t = np.clip(t_raw, 0.0, 1.0)
+            if wall is None:
+                dist2 = (gx - t * u[0]) ** 2 + (gy - t * u[1]) ** 2 + (gz - t * u[2]) ** 2
+                inside = dist2 <= (ra + t * (rc - ra)) ** 2
+            else:
+                inside = _shaped_piece(wall, idx[k], idx[k + 1], (gx, gy, gz), u, t_raw, ra, rc, voxel,
+                                       first=k == 0, last=k == len(pts) - 2)
             mask[box_lo[0]:box_hi[0], box_lo[1]:box_hi[1], box_lo[2]:box_hi[2]] |= inside
     return mask, affine
+
+
+def _shaped_piece(wall: _WallShape, ia: int, ic: int, g: tuple[np.ndarray, np.ndarray, np.ndarray],
+                  u: np.ndarray, t_raw: np.ndarray, ra: float, rc: float, voxel: float, first: bool,
+                  last: bool) -> np.ndarray:
+    """Voxels inside one piece (points `ia` to `ic`) of a branch with a shaped wall: the tube between
+    the piece's end planes, widened by a voxel at inner joints so that pieces overlap, plus a round cap
+    (the nominal radius) at the branch's two ends. `g`: voxel centres minus the piece's start (mm)."""
+    gx, gy, gz = g
+    length = math.sqrt(float(u @ u))
+    axis = u / length
+    e1 = wall.e1[ia] - (wall.e1[ia] @ axis) * axis
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    wx, wy, wz = gx - t_raw * u[0], gy - t_raw * u[1], gz - t_raw * u[2]
+    d = np.sqrt(wx**2 + wy**2 + wz**2)
+    theta = np.arctan2(wx * e2[0] + wy * e2[1] + wz * e2[2], wx * e1[0] + wy * e1[1] + wz * e1[2])
+    t = np.clip(t_raw, 0.0, 1.0)
+    r = wall.radius(ra + t * (rc - ra), wall.s[ia] + t_raw * (wall.s[ic] - wall.s[ia]), theta)
+    lo = 0.0 if first else -voxel / length
+    hi = 1.0 if last else 1.0 + voxel / length
+    inside = (t_raw >= lo) & (t_raw <= hi) & (d <= r)
+    if first:
+        inside |= (t_raw < 0) & (gx**2 + gy**2 + gz**2 <= ra**2)
+    if last:
+        inside |= (t_raw > 1) & ((gx - u[0]) ** 2 + (gy - u[1]) ** 2 + (gz - u[2]) ** 2 <= rc**2)
+    return inside
 
 
 # ----------------------------------------------------------------------------------------------
@@ -606,7 +723,8 @@ def generate_phantom(seed: int, config: PhantomConfig = PhantomConfig()) -> Phan
     if not isinstance(config, PhantomConfig):
         raise InputError(f"The phantom config must be a PhantomConfig, got {type(config).__name__}.")
     grown = _Grower(int(seed), config).grow()
-    mask, affine = _rasterise(grown, config.voxel_size_mm, config.margin_mm, config.sample_spacing_mm)
+    mask, affine = _rasterise(grown, config.voxel_size_mm, config.margin_mm, config.sample_spacing_mm,
+                              _wall_shapes(grown, config, int(seed)))
     tree = AirwayTree(
         root=grown[0].id,
         branches=[Branch(b.id, b.parent, b.generation, b.points, b.radius) for b in grown],

@@ -252,3 +252,60 @@ def test_ct_spacing_for_is_a_clinical_voxel_size_fixed_by_the_seed():
         assert all(0.5 <= v <= 1.0 for v in sp)
         slice_axes |= {k for k, v in enumerate(sp) if sp.count(v) == 1}
     assert len(set(spacings)) == 40 and slice_axes == {0, 1, 2}  # the slice axis lands on every array axis
+
+
+def _wall_distance(mask: np.ndarray, affine: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> float:
+    """Distance (mm) from `origin` along `direction` to the first voxel outside the mask (0.05 mm steps)."""
+    inv = np.linalg.inv(affine)
+    for r in np.arange(0.0, 20.0, 0.05):
+        ijk = np.rint(inv[:3, :3] @ (origin + r * direction) + inv[:3, 3]).astype(int)
+        if not mask[tuple(ijk)]:
+            return float(r)
+    raise AssertionError("no wall within 20 mm")
+
+
+def test_large_airway_walls_get_rings_and_an_oval_section_and_nothing_else_changes():
+    from bronchopt.anatomy.phantom import _wall_shapes
+
+    plain_cfg = PhantomConfig(generations=2, wall_irregularity=0.0)
+    cfg = PhantomConfig(generations=2, wall_irregularity=0.0, cartilage_ring_mm=1.0, large_airway_ovality=0.06)
+    plain, ringed = generate_phantom(5, plain_cfg), generate_phantom(5, cfg)
+    # The tree is the same; only voxels near the trachea and the main bronchi change.
+    for a, b in zip(plain.tree.branches, ringed.tree.branches):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.radius, b.radius)
+    assert plain.mask.shape == ringed.mask.shape
+    changed = np.argwhere(plain.mask ^ ringed.mask)
+    assert len(changed) > 1000
+    world = changed * cfg.voxel_size_mm + plain.affine[:3, 3]
+    large = np.concatenate([b.points for b in plain.tree.branches if b.generation <= 1])
+    from scipy.spatial import cKDTree
+
+    reach = max(b.radius.max() for b in plain.tree.branches if b.generation <= 1) * 1.2 + 1.5
+    assert cKDTree(large).query(world)[0].max() < reach
+    # Along the trachea's anterior wall the radius rises and falls with the drawn ring spacing and
+    # about the drawn height; along its membranous posterior wall it does not.
+    from bronchopt.anatomy.phantom import _Grower
+
+    trachea = ringed.tree.by_id()[ringed.tree.root]
+    shape = _wall_shapes(_Grower(5, cfg).grow(), cfg, 5)[trachea.id]
+    assert 0.5 <= shape.ring_mm <= 1.0 and 3.5 <= shape.period_mm <= 5.0
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(trachea.points, axis=0), axis=1))]
+    keep = (s > 15.0) & (s < s[-1] - 15.0)
+    anterior = np.array([0.0, 1.0, 0.0])
+    front = np.array([_wall_distance(ringed.mask, ringed.affine, p, anterior) for p in trachea.points[keep]])
+    back = np.array([_wall_distance(ringed.mask, ringed.affine, p, -anterior) for p in trachea.points[keep]])
+    ring = ((1 + np.cos(2 * np.pi * s[keep] / shape.period_mm + shape.phase)) / 2) ** 3
+    front_d, back_d = front - front.mean(), back - back.mean()
+    assert np.corrcoef(front_d, -ring)[0, 1] > 0.7
+    assert 0.5 * shape.ring_mm < np.ptp(np.convolve(front_d, np.ones(3) / 3, "valid")) < 2.0 * shape.ring_mm + 1.0
+    assert back_d.std() < 0.5 * front_d.std()
+    # Off, nothing is drawn and the mask is the round one.
+    assert _wall_shapes(_Grower(5, plain_cfg).grow(), plain_cfg, 5) == {}
+
+
+def test_wall_shape_settings_are_checked():
+    for bad in (dict(cartilage_ring_mm=-0.1), dict(cartilage_ring_mm=3.0), dict(large_airway_ovality=0.5),
+                dict(cartilage_ring_period_mm=(5.0, 3.0)), dict(cartilage_ring_period_mm=(0.5, 3.0))):
+        with pytest.raises(InputError, match="PhantomConfig"):
+            PhantomConfig(**bad)
