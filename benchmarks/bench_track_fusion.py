@@ -1,7 +1,7 @@
 """Tracking variants on whole sequences, one line each (issue 10, session 9; phantoms choose).
 
     .venv/bin/python benchmarks/bench_track_fusion.py --sequences SEQ [SEQ ...] [--frames N]
-        [--net shipped|ct3|ctn] [--ramp SI] --variants VARIANT [VARIANT ...]
+        [--net shipped|ct3|ctn|ens:SPEC] [--ramp SI] --variants VARIANT [VARIANT ...]
 
 A VARIANT is `base` or comma-separated `key=JSON` overrides: `T.<field>` a `TrackingConfig` field
 (e.g. `T.fusion_sigma_mm=2.0`), `H.<field>` a `HypothesisConfig` field (`H.on=1` for the defaults)
@@ -29,12 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from noisy_depth import NoisyDepth  # noqa: E402
 
 from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
-from bronchopt.models.depth_net import NOISY_CHECKPOINT, load_depth_estimator  # noqa: E402
+from bronchopt.models.depth_net import load_depth_estimator  # noqa: E402
 from bronchopt.register.hypotheses import HypothesisConfig  # noqa: E402
 from bronchopt.register.tracking import TrackingConfig, track_frames, track_refiner  # noqa: E402
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 
-CTN = NOISY_CHECKPOINT  # session 7's ctn (benchmarks/weights/depth_net_s7_ctn.pt), shipped since session 9
+CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict | None]:
@@ -60,14 +60,23 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", required=True)
     ap.add_argument("--variants", nargs="+", required=True)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    ap.add_argument("--net", choices=("shipped", "ct3", "ctn"), default="shipped",
+    ap.add_argument("--net", default="shipped",
                     help="shipped: the package's estimator (since session 9 the ensemble); ct3: depth_net.pt "
-                         "alone with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network")
+                         "alone with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network; "
+                         "ens:SPEC: an ensemble as candidates.py's BRONCHOPT_DEPTH_ENSEMBLE writes it")
     ap.add_argument("--ramp", type=float, default=0.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    base = {"shipped": lambda: load_depth_estimator(), "ct3": lambda: load_depth_estimator(tta=4),
-            "ctn": lambda: load_depth_estimator(CTN)}[args.net]()
+    nets = {"shipped": lambda: load_depth_estimator(), "ct3": lambda: load_depth_estimator(tta=4),
+            "ctn": lambda: load_depth_estimator(CTN)}
+    if args.net.startswith("ens:"):
+        from candidates import ensemble_from_spec
+
+        base = ensemble_from_spec(args.net[4:])
+    elif args.net in nets:
+        base = nets[args.net]()
+    else:
+        ap.error(f"--net: shipped, ct3, ctn or ens:SPEC, got {args.net!r}")
     for seq_dir in args.sequences:
         seq = read_sequence(seq_dir)
         case = seq.case()

@@ -24,7 +24,7 @@ import torch
 
 from bronchopt.eval.metrics import rotation_error_rad, translation_error_mm
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import NOISY_CHECKPOINT, load_depth_estimator
+from bronchopt.models.depth_net import load_depth_estimator
 from bronchopt.register.base import Frame
 from bronchopt.register.diffrend import VARIANTS, CaseParts, DiffRendMethod
 from bronchopt.register.refiner import RefinerConfig
@@ -32,7 +32,7 @@ from bronchopt.register.tracking import TRACK_REFINER, CenterlineAxes, track_ref
 from bronchopt.register.verify import Evidence, VerifierConfig
 from bronchopt.sequence.io import read_sequence
 
-CTN = NOISY_CHECKPOINT  # session 7's ctn (benchmarks/weights/depth_net_s7_ctn.pt), shipped since session 9
+CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
 
 
 def _depth(seq, k: int, estimator) -> np.ndarray:
