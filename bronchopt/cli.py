@@ -15,7 +15,8 @@ def _cmd_phantom(args: argparse.Namespace) -> None:
                                            write_phantom)
 
     check_phantom_out(args.out)
-    config = PhantomConfig(voxel_size_mm=args.voxel_size, generations=args.generations)
+    config = PhantomConfig(voxel_size_mm=args.voxel_size, generations=args.generations,
+                           cartilage_ring_mm=args.cartilage_rings, large_airway_ovality=args.ovality)
     phantom = generate_phantom(args.seed, config)
     voxels = f"{args.voxel_size} mm"
     if args.segmentation_noise and args.ct_spacing is None:
@@ -113,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segmentation-noise", type=float, default=0.0, metavar="SIGMA",
                    help="with --ct-spacing: roughen the boundary as a real segmentation's is (noise of this "
                         "share of a voxel, 0-0.5, on the partial volume; default 0)")
+    p.add_argument("--cartilage-rings", type=float, default=0.0, metavar="MM",
+                   help="ridges of about this height (0-2 mm) across the trachea's and main bronchi's wall every "
+                        "3.5-5 mm, as cartilage rings make them in a real CT (default 0: a smooth wall)")
+    p.add_argument("--ovality", type=float, default=0.0, metavar="A",
+                   help="make the trachea's and main bronchi's cross-sections oval and D-shaped: second and third "
+                        "harmonics of up to this share of the radius (0-0.2; default 0: round)")
     p.set_defaults(func=_cmd_phantom)
 
     p = sub.add_parser("prepare", help="airway segmentation -> mesh, centerline, SDF (a case folder)")

@@ -309,3 +309,17 @@ def test_wall_shape_settings_are_checked():
                 dict(cartilage_ring_period_mm=(5.0, 3.0)), dict(cartilage_ring_period_mm=(0.5, 3.0))):
         with pytest.raises(InputError, match="PhantomConfig"):
             PhantomConfig(**bad)
+
+
+def test_phantom_cli_writes_ringed_oval_large_airways(tmp_path, capsys):
+    from bronchopt.cli import main
+
+    plain, ringed = tmp_path / "a.nii.gz", tmp_path / "b.nii.gz"
+    assert main(["phantom", "--seed", "3", "--generations", "2", "--out", str(plain)]) == 0
+    assert main(["phantom", "--seed", "3", "--generations", "2", "--out", str(ringed), "--cartilage-rings", "1.0",
+                 "--ovality", "0.08"]) == 0
+    a, b = int(load_airway(plain).mask.sum()), int(load_airway(ringed).mask.sum())
+    assert a != b and abs(b / a - 1.0) < 0.05                             # the same airway, another wall
+    capsys.readouterr()
+    assert main(["phantom", "--seed", "3", "--out", str(tmp_path / "c.nii.gz"), "--cartilage-rings", "5"]) == 2
+    assert "cartilage_ring_mm" in capsys.readouterr().err and not (tmp_path / "c.nii.gz").exists()
