@@ -12,7 +12,7 @@ larger value is farther. It is computed without gradient and does not edit its i
 The shipped estimator (`SHIPPED_ELEMENTS`) is two `DepthNet`s, small U-Nets (about 0.9 M parameters
 each) trained on rendered phantom frames only (`bronchopt train depth`): `depth_net.pt`, best on exact
 surfaces, and `depth_net_noisy.pt`, its fine-tune on phantoms whose coarse voxel copies have a noisy
-boundary as real segmentations do. They share the four quarter turns of the test-time augmentation
+boundary as real segmentations do (since session 10 also on ringed, oval large airways). They share the four quarter turns of the test-time augmentation
 (`DepthEnsemble`), so the pair costs what one network with TTA 4 costs. Each network works at
 `DepthNetConfig.size` (128 x 128): a frame of another size is resized in (bilinear, antialiased; a
 non-square frame is stretched) and the log-depth resized back. The network predicts log-depth up to a
