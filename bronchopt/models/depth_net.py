@@ -315,9 +315,11 @@ quarter turns). Chosen on phantoms only (BENCHMARKS.md "Session 9:
 two depth networks as one estimator"): `diffrend-best` over six seeds of three phantom groups, 720
 pairs each, against `depth_net.pt` alone with TTA 4: noisy coarse voxels 0.896 / 0.1260 -> 0.843 /
 0.1227 mm / rad, coarse voxels +0.025 mm / +0.0047 rad, 0.5 mm surfaces +0.031 mm / +0.0003 rad, the
-share made worse 2.4 / 2.4 / 2.6 %. `bronchopt train all --ship` replaces `depth_net.pt` only;
-`depth_net_noisy.pt` is a fine-tune (`bronchopt train depth --init`, BENCHMARKS.md "Session 7:
-segmentation noise")."""
+share made worse 2.4 / 2.4 / 2.6 %. Since session 10 `depth_net_noisy.pt` is that network fine-tuned
+again on ringed, oval large airways as well (BENCHMARKS.md "Session 10: phantom tracheas with cartilage
+rings"): lower on every pool, ringed large airways 1.082 -> 1.035 mm. `bronchopt train all --ship`
+replaces `depth_net.pt` only; `depth_net_noisy.pt` is a fine-tune (`bronchopt train depth --init`,
+BENCHMARKS.md "Session 7: segmentation noise" and "Session 10")."""
 
 
 def shipped_depth_files() -> list[Path]:
