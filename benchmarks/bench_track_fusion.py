@@ -35,6 +35,7 @@ from bronchopt.register.tracking import TrackingConfig, track_frames, track_refi
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 
 CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
+CT3 = Path(__file__).resolve().parent / "weights" / "depth_net_s5_ct3.pt"  # session 5's ct3 (depth_net.pt until session 10)
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict | None]:
@@ -61,13 +62,13 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", required=True)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--net", default="shipped",
-                    help="shipped: the package's estimator (since session 9 the ensemble); ct3: depth_net.pt "
-                         "alone with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network; "
+                    help="shipped: the package's estimator ; ct3: session 5's network "
+                         "(benchmarks/weights/depth_net_s5_ct3.pt) with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network; "
                          "ens:SPEC: an ensemble as candidates.py's BRONCHOPT_DEPTH_ENSEMBLE writes it")
     ap.add_argument("--ramp", type=float, default=0.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    nets = {"shipped": lambda: load_depth_estimator(), "ct3": lambda: load_depth_estimator(tta=4),
+    nets = {"shipped": lambda: load_depth_estimator(), "ct3": lambda: load_depth_estimator(CT3, tta=4),
             "ctn": lambda: load_depth_estimator(CTN)}
     if args.net.startswith("ens:"):
         from candidates import ensemble_from_spec

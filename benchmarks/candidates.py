@@ -10,7 +10,8 @@
 `BRONCHOPT_DEPTH_NET`: a `depth_net.pt` (default: the shipped one); `BRONCHOPT_DEPTH_TTA`: its
 test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`);
 `BRONCHOPT_DEPTH_ENSEMBLE`: instead, a `DepthEnsemble` written `PATH:K,K+PATH:K,K` (each network with
-its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shipped network); `BRONCHOPT_MAX_SCORE`: the
+its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shipped `depth_net.pt`, which is session 10's ctr since then and was ct3,
+`benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:

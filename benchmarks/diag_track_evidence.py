@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/diag_track_evidence.py tangent|grid|search SEQ [SEQ ...]
 
 On every tenth of a simulated sequence's first 100 frames (the trachea), the verifier's score (the
-tracking refiner's settings) under the true depth, ct3's estimate (`depth_net.pt` alone with TTA 4, the
-shipped estimator until session 9) and the noise-trained ctn alone (`depth_net_noisy.pt`, a member of
+tracking refiner's settings) under the true depth, ct3's estimate (`benchmarks/weights/depth_net_s5_ct3.pt` with TTA 4, the
+shipped estimator until session 9) and the noise-trained ctn alone (`benchmarks/weights/depth_net_s7_ctn.pt`, a member of
 the shipped ensemble since session 9):
 - `tangent`: the true pose shifted along the centerline tangent, -10 ... +10 mm; each frame's best shift;
 - `grid`: camera centres on a grid around the truth (camera x, y -6 ... 6 mm, z -10 ... 4 mm), with the
@@ -33,6 +33,7 @@ from bronchopt.register.verify import Evidence, VerifierConfig
 from bronchopt.sequence.io import read_sequence
 
 CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
+CT3 = Path(__file__).resolve().parent / "weights" / "depth_net_s5_ct3.pt"  # session 5's ct3 (depth_net.pt until session 10)
 
 
 def _depth(seq, k: int, estimator) -> np.ndarray:
@@ -99,7 +100,7 @@ def main(argv: list[str]) -> None:
         raise SystemExit(2)
     torch.set_num_threads(2)
     ctn = load_depth_estimator(CTN)
-    estimators = {"true": None, "ct3": load_depth_estimator(tta=4), "ctn": ctn}
+    estimators = {"true": None, "ct3": load_depth_estimator(CT3, tta=4), "ctn": ctn}
     for seq_dir in argv[1:]:
         seq = read_sequence(seq_dir)
         print(f"{seq_dir} ({argv[0]})")

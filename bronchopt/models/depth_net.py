@@ -9,12 +9,13 @@ Any object with this contract is a depth estimator (`DepthEstimator`):
 The depth is z-depth along the optical axis (DESIGN §3) up to an unknown positive factor per image: a
 larger value is farther. It is computed without gradient and does not edit its input.
 
-The shipped estimator (`SHIPPED_ELEMENTS`) is two `DepthNet`s, small U-Nets (about 0.9 M parameters
-each) trained on rendered phantom frames only (`bronchopt train depth`): `depth_net.pt`, best on exact
-surfaces, and `depth_net_noisy.pt`, its fine-tune on phantoms whose coarse voxel copies have a noisy
-boundary as real segmentations do (since session 10 also on ringed, oval large airways). They share the four quarter turns of the test-time augmentation
-(`DepthEnsemble`), so the pair costs what one network with TTA 4 costs. Each network works at
-`DepthNetConfig.size` (128 x 128): a frame of another size is resized in (bilinear, antialiased; a
+The shipped estimator is one `DepthNet`, a small U-Net (about 0.9 M parameters) trained on rendered
+phantom frames only (`bronchopt train depth`), averaged over the four quarter turns of the frame
+(test-time augmentation, `DEFAULT_TTA`). Since session 10 it is the network trained on coarse voxel
+copies with a noisy boundary and on ringed, oval large airways, as real segmentations show them
+(BENCHMARKS.md "Session 10: phantom tracheas with cartilage rings"). `DepthEnsemble` averages several
+networks over their own turns, for candidates (`depth_ensemble`); sessions 9 and 10 shipped one.
+Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in (bilinear, antialiased; a
 non-square frame is stretched) and the log-depth resized back. The network predicts log-depth up to a
 shift; the estimator removes each image's mean log-depth and returns `exp`, so its output has
 geometric mean 1 over the image.
@@ -63,13 +64,10 @@ __all__ = [
     "save_depth_net",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
-    "NOISY_CHECKPOINT",
-    "SHIPPED_ELEMENTS",
     "CHECKPOINT_FORMAT",
 ]
 
 SHIPPED_CHECKPOINT = WEIGHTS_DIR / "depth_net.pt"
-NOISY_CHECKPOINT = WEIGHTS_DIR / "depth_net_noisy.pt"
 CHECKPOINT_FORMAT = "bronchopt-depth-net/1"
 
 
@@ -308,23 +306,9 @@ def load_depth_net(path: str | Path | None = None) -> DepthNet:
     return net
 
 
-SHIPPED_ELEMENTS: tuple[tuple[int, ...], ...] = ((0, 2), (1, 3))
-"""The shipped estimator: `depth_net.pt` and `depth_net_noisy.pt` (`shipped_depth_files`), each with
-its dihedral elements (`images.dihedral`: 0 and 2 are the image and its half turn, 1 and 3 the
-quarter turns). Chosen on phantoms only (BENCHMARKS.md "Session 9:
-two depth networks as one estimator"): `diffrend-best` over six seeds of three phantom groups, 720
-pairs each, against `depth_net.pt` alone with TTA 4: noisy coarse voxels 0.896 / 0.1260 -> 0.843 /
-0.1227 mm / rad, coarse voxels +0.025 mm / +0.0047 rad, 0.5 mm surfaces +0.031 mm / +0.0003 rad, the
-share made worse 2.4 / 2.4 / 2.6 %. Since session 10 `depth_net_noisy.pt` is that network fine-tuned
-again on ringed, oval large airways as well (BENCHMARKS.md "Session 10: phantom tracheas with cartilage
-rings"): lower on every pool, ringed large airways 1.082 -> 1.035 mm. `bronchopt train all --ship`
-replaces `depth_net.pt` only; `depth_net_noisy.pt` is a fine-tune (`bronchopt train depth --init`,
-BENCHMARKS.md "Session 7: segmentation noise" and "Session 10")."""
-
-
 def shipped_depth_files() -> list[Path]:
-    """The weight files of the shipped estimator, in the order of `SHIPPED_ELEMENTS` (provenance)."""
-    return [SHIPPED_CHECKPOINT, NOISY_CHECKPOINT]
+    """The weight files of the shipped estimator (provenance)."""
+    return [SHIPPED_CHECKPOINT]
 
 
 def load_depth_estimator(path: str | Path | None = None, tta: int | None = None) -> DepthEstimator:
@@ -332,14 +316,10 @@ def load_depth_estimator(path: str | Path | None = None, tta: int | None = None)
 
     Args:
         path: a file written by `save_depth_net` (e.g. `RUN_DIR/depth_net.pt` of `bronchopt train
-            depth`), loaded as one `DepthNetEstimator`; None = the shipped estimator
-            (`SHIPPED_ELEMENTS`, a `DepthEnsemble` of the two files in `bronchopt/weights/`).
-        tta: test-time augmentation of a single network (`DepthNetEstimator`); None = `DEFAULT_TTA`.
-            Given with `path` None, the shipped `depth_net.pt` alone with this augmentation.
+            depth`), loaded as one `DepthNetEstimator`; None = the shipped `bronchopt/weights/depth_net.pt`.
+        tta: test-time augmentation (`DepthNetEstimator`); None = `DEFAULT_TTA` (the shipped setting).
     Raises:
         InputError: a file is missing or is not a depth-network checkpoint.
     """
-    if path is None and tta is None:
-        return depth_ensemble(list(zip(shipped_depth_files(), SHIPPED_ELEMENTS)))
     return DepthNetEstimator(load_depth_net(path), DEFAULT_TTA if tta is None else tta)
 

@@ -79,24 +79,21 @@ def test_bad_checkpoints(tmp_path):
 
 
 def test_shipped_checkpoint(shipped):
-    from bronchopt.models.depth_net import NOISY_CHECKPOINT, SHIPPED_ELEMENTS, DepthEnsemble, shipped_depth_files
+    from bronchopt.models.depth_net import shipped_depth_files
 
-    for path in (SHIPPED_CHECKPOINT, NOISY_CHECKPOINT):
-        assert path.is_file() and path.stat().st_size <= 5 * 1024 * 1024
-        assert path.with_suffix(".json").is_file()
-    assert shipped_depth_files() == [SHIPPED_CHECKPOINT, NOISY_CHECKPOINT]
-    # the shipped estimator: the two networks sharing the four quarter turns (the cost of TTA 4)
-    assert isinstance(shipped, DepthEstimator) and isinstance(shipped, DepthEnsemble) and shipped.tta == DEFAULT_TTA
-    assert sorted(k for m in shipped.members for k in m.elements) == [0, 1, 2, 3]
-    assert tuple(m.elements for m in shipped.members) == SHIPPED_ELEMENTS
-    for m in shipped.members:
-        assert not m.net.training and m.device.type == "cpu"
-        assert all(not p.requires_grad or p.grad is None for p in m.net.parameters())
+    assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 5 * 1024 * 1024
+    assert SHIPPED_CHECKPOINT.with_suffix(".json").is_file()
+    assert shipped_depth_files() == [SHIPPED_CHECKPOINT]
+    # the shipped estimator: depth_net.pt over the four quarter turns
+    assert isinstance(shipped, DepthEstimator) and isinstance(shipped, DepthNetEstimator)
+    assert shipped.tta == DEFAULT_TTA == 4 and shipped.elements == (0, 1, 2, 3)
+    assert not shipped.net.training and shipped.device.type == "cpu"
+    assert all(not p.requires_grad or p.grad is None for p in shipped.net.parameters())
     d = shipped(torch.rand(1, 3, 200, 200))
     assert d.shape == (1, 200, 200) and (d > 0).all()
-    # with a TTA given, the shipped depth_net.pt alone
-    single = load_depth_estimator(tta=4)
-    assert isinstance(single, DepthNetEstimator) and single.elements == (0, 1, 2, 3)
+    # a TTA given: the same network with that augmentation
+    single = load_depth_estimator(tta=1)
+    assert isinstance(single, DepthNetEstimator) and single.elements == (0,)
 
 
 def test_dihedral_inverse_undoes_each_element():
