@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import CT3, CTN  # noqa: E402
 from noisy_depth import NoisyDepth  # noqa: E402
 
 from bronchopt.eval.sequence_metrics import trajectory_metrics  # noqa: E402
@@ -34,8 +35,6 @@ from bronchopt.register.hypotheses import HypothesisConfig  # noqa: E402
 from bronchopt.register.tracking import TrackingConfig, track_frames, track_refiner  # noqa: E402
 from bronchopt.sequence.io import read_sequence  # noqa: E402
 
-CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
-CT3 = Path(__file__).resolve().parent / "weights" / "depth_net_s5_ct3.pt"  # session 5's ct3 (depth_net.pt until session 10)
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict | None]:
@@ -62,7 +61,7 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", required=True)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--net", default="shipped",
-                    help="shipped: the package's estimator ; ct3: session 5's network "
+                    help="shipped: the package's estimator; ct3: session 5's network "
                          "(benchmarks/weights/depth_net_s5_ct3.pt) with TTA 4 (the shipped estimator until session 9); ctn: the noise-trained network; "
                          "ens:SPEC: an ensemble as candidates.py's BRONCHOPT_DEPTH_ENSEMBLE writes it")
     ap.add_argument("--ramp", type=float, default=0.0)

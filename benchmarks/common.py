@@ -1,4 +1,5 @@
-"""What every benchmark script shares: the machine description at the head of its results, and timing."""
+"""What every benchmark script shares: the machine description at the head of its results, timing, and
+the depth networks kept for reproducing earlier sessions' figures."""
 
 from __future__ import annotations
 
@@ -11,6 +12,10 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+
+WEIGHTS = Path(__file__).resolve().parent / "weights"
+CT3 = WEIGHTS / "depth_net_s5_ct3.pt"  # session 5's ct3: the shipped depth_net.pt until session 10
+CTN = WEIGHTS / "depth_net_s7_ctn.pt"  # session 7's ctn: an ensemble member in session 9 only
 
 
 def machine_lines() -> list[str]:

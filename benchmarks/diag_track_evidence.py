@@ -32,8 +32,9 @@ from bronchopt.register.tracking import TRACK_REFINER, CenterlineAxes, track_ref
 from bronchopt.register.verify import Evidence, VerifierConfig
 from bronchopt.sequence.io import read_sequence
 
-CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"  # session 7's ctn (shipped in session 9 only)
-CT3 = Path(__file__).resolve().parent / "weights" / "depth_net_s5_ct3.pt"  # session 5's ct3 (depth_net.pt until session 10)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import CT3, CTN  # noqa: E402
+
 
 
 def _depth(seq, k: int, estimator) -> np.ndarray:

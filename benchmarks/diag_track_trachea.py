@@ -25,7 +25,9 @@ from bronchopt.register.tracking import TRACK_REFINER
 from bronchopt.register.verify import Evidence, VerifierConfig
 from bronchopt.sequence.io import read_sequence
 
-CTN = Path(__file__).resolve().parent / "weights" / "depth_net_s7_ctn.pt"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import CT3, CTN  # noqa: E402
+
 SHIFTS_MM = np.arange(-6.0, 6.1, 1.0)
 
 
@@ -46,7 +48,8 @@ def axial_scores(seq_dir: Path, estimators: dict) -> dict[str, np.ndarray]:
 
 def main(argv: list[str]) -> None:
     torch.set_num_threads(2)
-    estimators = {"true depth": None, "shipped": load_depth_estimator(), "ctn": load_depth_estimator(CTN)}
+    # "shipped" is ct3, the shipped network when this ran (session 8), so that its raw file reproduces
+    estimators = {"true depth": None, "shipped": load_depth_estimator(CT3, tta=4), "ctn": load_depth_estimator(CTN)}
     zero = int(np.argmin(np.abs(SHIFTS_MM)))
     for seq_dir in argv:
         print(seq_dir, "- shifts", SHIFTS_MM.tolist())

@@ -4,7 +4,7 @@
 
 Writes `(1 - alpha) * BASE + alpha * TUNED` (`models.checkpoint.interpolate_weights`, WiSE-FT) as a
 depth-network checkpoint. Session 8's candidates were
-`weight_soup.py bronchopt/weights/depth_net.pt benchmarks/weights/depth_net_s7_ctn.pt --alpha A`
+`weight_soup.py benchmarks/weights/depth_net_s5_ct3.pt benchmarks/weights/depth_net_s7_ctn.pt --alpha A`
 (BENCHMARKS.md "Session 8"; none is shipped). It trains nothing and reads no evaluation case. Bad input: one sentence,
 exit 2, nothing written.
 """

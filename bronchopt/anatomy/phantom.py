@@ -592,8 +592,8 @@ class _WallShape:
         return r0 * shape - self.ring_mm * ring * sector
 
     @property
-    def reach(self) -> float:
-        """How far (relative, and mm) the wall can stand outside the nominal radius: (factor, mm)."""
+    def reach(self) -> tuple[float, float]:
+        """How far the wall can stand outside the nominal radius: (factor on it, mm beyond that)."""
         return 1.0 + sum(a for _, a, _ in self.harmonics), self.ring_mm * 5.0 / 16.0
 
 

@@ -15,10 +15,10 @@ phantom frames only (`bronchopt train depth`), averaged over the four quarter tu
 copies with a noisy boundary and on ringed, oval large airways, as real segmentations show them
 (BENCHMARKS.md "Session 10: phantom tracheas with cartilage rings"). `DepthEnsemble` averages several
 networks over their own turns, for candidates (`depth_ensemble`); sessions 9 and 10 shipped one.
-Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in (bilinear, antialiased; a
-non-square frame is stretched) and the log-depth resized back. The network predicts log-depth up to a
-shift; the estimator removes each image's mean log-depth and returns `exp`, so its output has
-geometric mean 1 over the image.
+Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in
+(bilinear, antialiased; a non-square frame is stretched) and the log-depth resized back. The network
+predicts log-depth up to a shift; the estimator removes each image's mean log-depth and returns `exp`,
+so its output has geometric mean 1 over the image.
 
     from bronchopt.models.depth_net import load_depth_estimator
     estimate = load_depth_estimator()            # the shipped estimator, CPU, eval mode
@@ -60,7 +60,6 @@ __all__ = [
     "DepthEnsemble",
     "depth_ensemble",
     "load_depth_estimator",
-    "shipped_depth_files",
     "save_depth_net",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
@@ -304,11 +303,6 @@ def load_depth_net(path: str | Path | None = None) -> DepthNet:
     net, _ = build_from_checkpoint(path, CHECKPOINT_FORMAT, "depth-network", "bronchopt train depth",
                                    lambda c: DepthNet(from_dict(DepthNetConfig, c)))
     return net
-
-
-def shipped_depth_files() -> list[Path]:
-    """The weight files of the shipped estimator (provenance)."""
-    return [SHIPPED_CHECKPOINT]
 
 
 def load_depth_estimator(path: str | Path | None = None, tta: int | None = None) -> DepthEstimator:

@@ -64,10 +64,10 @@ class DepthSource:
 
     def weights(self) -> list[str]:
         """The weight files this source loads (the packaged estimator's, unless given an estimator)."""
-        from bronchopt.models.depth_net import shipped_depth_files
+        from bronchopt.models.depth_net import SHIPPED_CHECKPOINT
 
         shipped = self.kind == "estimate" and (self._estimator is None or self._loaded_shipped)
-        return [str(p) for p in shipped_depth_files()] if shipped else []
+        return [str(SHIPPED_CHECKPOINT)] if shipped else []
 
     def tta(self) -> int | None:
         """The estimator's test-time augmentation (`models.depth_net.TTA_ELEMENTS`), for provenance:

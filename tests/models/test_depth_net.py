@@ -79,11 +79,8 @@ def test_bad_checkpoints(tmp_path):
 
 
 def test_shipped_checkpoint(shipped):
-    from bronchopt.models.depth_net import shipped_depth_files
-
     assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 5 * 1024 * 1024
     assert SHIPPED_CHECKPOINT.with_suffix(".json").is_file()
-    assert shipped_depth_files() == [SHIPPED_CHECKPOINT]
     # the shipped estimator: depth_net.pt over the four quarter turns
     assert isinstance(shipped, DepthEstimator) and isinstance(shipped, DepthNetEstimator)
     assert shipped.tta == DEFAULT_TTA == 4 and shipped.elements == (0, 1, 2, 3)

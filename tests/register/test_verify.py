@@ -139,9 +139,9 @@ def test_every_builtin_method_describes_itself():
     assert make_method("bronchopt").describe()["config"]["depth_tta"] == DEFAULT_TTA
     assert make_method("diffrend-best").describe()["config"]["depth_tta"] == DEFAULT_TTA
     # the shipped depth estimate's file is recorded
-    from bronchopt.models.depth_net import shipped_depth_files
+    from bronchopt.models.depth_net import SHIPPED_CHECKPOINT
 
-    files = [str(p) for p in shipped_depth_files()]
+    files = [str(SHIPPED_CHECKPOINT)]
     assert make_method("diffrend-best").describe()["weights"] == files
     assert make_method("bronchopt").describe()["weights"][-len(files):] == files
     assert make_method("diffrend-oracle").describe()["config"]["depth_tta"] is None
