@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_track_fusion.py --sequences SEQ [SEQ ...] [--frames N]
         [--net shipped|ct3|ctn|ens:SPEC] [--ramp SI] --variants VARIANT [VARIANT ...]
 
-A VARIANT is `base` or comma-separated `key=JSON` overrides: `T.<field>` a `TrackingConfig` field
+A VARIANT is `base` or comma-separated `key=JSON` overrides (a JSON list may hold commas): `T.<field>` a `TrackingConfig` field
 (e.g. `T.fusion_sigma_mm=2.0`), `H.<field>` a `HypothesisConfig` field (`H.on=1` for the defaults)
 that turns the centerline hypotheses on, anything else a `RefinerConfig` field of `track-refiner`
 (e.g. `prior_rot=1000,prior_levels="all"`). `--net`: the package's estimator (`shipped`), `depth_net.pt`
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -40,7 +41,7 @@ from bronchopt.sequence.io import read_sequence  # noqa: E402
 def parse_variant(text: str) -> tuple[dict, dict, dict | None]:
     """`base` or `key=JSON,...` -> (RefinerConfig, TrackingConfig, HypothesisConfig or None) overrides."""
     refiner, tracking, hypotheses = {}, {}, None
-    for item in ([] if text == "base" else text.split(",")):
+    for item in ([] if text == "base" else re.split(r",(?=[A-Za-z_.]+=)", text)):
         key, value = item.split("=", 1)
         if key.startswith("H."):
             hypotheses = hypotheses or {}

@@ -129,6 +129,14 @@ VARIANTS: dict[str, tuple] = {
     # session 4, second round: the same with the rotation held at the tracker's (`rotation_gate` inf)
     "no-lumen-carry-pull-0.05-rot-tracker": (DEFAULT_METHOD, {}),  # = session 4's default
     "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
+    # session 11: the estimate's log-depth exponent fitted per pose (`contrast_fit`), and starts moved
+    # along the optical axis (`start_axial_mm`) with a step budget that lets them be kept
+    "s11-cf": (_refiner(contrast_fit=0.15), {}),
+    "s11-cf-ax3": (_refiner(contrast_fit=0.15, start_axial_mm=(3.0,)), {}),
+    "s11-cf-ax36-step6": (_refiner(contrast_fit=0.15, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    "s11-ax36-step6": (_refiner(start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    "s11-cf10-ax36-step6": (_refiner(contrast_fit=0.10, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    "s11-cf25-ax36-step6": (_refiner(contrast_fit=0.25, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
 }
 for _name, (_method, _overrides) in VARIANTS.items():
     # every variant measured before session 7 made `axial_pull` 0.05 the default keeps 0, so that its

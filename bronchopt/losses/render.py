@@ -60,6 +60,7 @@ __all__ = [
     "ms_ssim_value",
     "msssim_render_loss",
     "huber",
+    "contrast_fit",
     "logdepth_residual",
     "logdepth_render_loss",
 ]
@@ -227,14 +228,33 @@ def huber(r: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a <= delta, 0.5 * r * r, delta * (a - 0.5 * delta))
 
 
+def contrast_fit(x: torch.Tensor, x_target: torch.Tensor, common: torch.Tensor, max_dev: float) -> torch.Tensor:
+    """The target's log-depth contrast relative to the rendered map's, `(B,)`: the least-squares slope
+    `a` of `x_target ~ a x` over C (both mean-removed), clamped to `[1 - max_dev, 1 + max_dev]`
+    (1 where C is empty or `x` is flat). A monocular estimate `d_e ~ k d^a` with `a != 1` reads the
+    far lumen too far (a > 1) or too near (a < 1); dividing `x_target` by `a` removes that power law
+    before the residual, so that it cannot pull the pose along a tube, where the far end is what
+    fixes the position. Not differentiated (`detach`): the residual's model treats it as known."""
+    m = common.to(x.dtype)
+    xx = (x * x * m).sum((-2, -1))
+    xy = (x * x_target * m).sum((-2, -1))
+    a = torch.where(xx > 1e-9, xy / xx.clamp_min(1e-9), torch.ones_like(xx))
+    return a.clamp(1.0 - max_dev, 1.0 + max_dev).detach()
+
+
 def logdepth_residual(
-    depth: torch.Tensor, valid: torch.Tensor, target: torch.Tensor, target_valid: torch.Tensor
+    depth: torch.Tensor, valid: torch.Tensor, target: torch.Tensor, target_valid: torch.Tensor,
+    contrast: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Scale-invariant log-depth residual `r = x - x_target` on C (0 elsewhere), with C and the union.
 
+    `contrast` > 0 also removes a power law of the target up to that deviation of its exponent
+    (`contrast_fit`): `r = x - x_target / a`. 0: scale invariance only.
     Returns `(r, common, union)`, each (B, H, W); `union` is where either map has a surface.
     """
     x, xt, common = normalized_log_depths(depth, valid, target, target_valid)
+    if contrast > 0:
+        xt = xt / contrast_fit(x, xt, common, contrast)[:, None, None]
     r = torch.where(common, x - xt, torch.zeros_like(x))
     return r, common, valid | target_valid
 
@@ -246,6 +266,7 @@ def logdepth_render_loss(
     target_valid: torch.Tensor,
     delta: float = 0.2,
     miss: float = 1.0,
+    contrast: float = 0.0,
 ) -> torch.Tensor:
     """Robust scale-invariant log-depth loss per batch item, `(B,)`.
 
@@ -253,7 +274,7 @@ def logdepth_render_loss(
     of the constant `huber(miss, delta)` on pixels where only one map has a surface, so that a pose
     cannot lower its loss by looking away from the surface. An empty union gives `huber(miss)`.
     """
-    r, common, union = logdepth_residual(depth, valid, target, target_valid)
+    r, common, union = logdepth_residual(depth, valid, target, target_valid, contrast)
     miss_cost = float(huber(torch.tensor(miss), delta))
     per_pixel = torch.where(common, huber(r, delta), torch.full_like(r, miss_cost))
     n_union = union.to(r.dtype).sum((-2, -1))

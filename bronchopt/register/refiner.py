@@ -39,6 +39,7 @@ step is never taken, so the result is always a finite pose.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Literal
@@ -104,6 +105,10 @@ class RefinerConfig:
     """Huber threshold of the log-depth residual (log units: 0.2 ~ 20 % depth error)."""
     miss_residual: float = 1.0
     """residual charged to a pixel where only one of the two maps has a surface."""
+    contrast_fit: float = 0.0
+    """(`logdepth`) largest deviation from 1 of the estimate's log-depth exponent that the residual
+    fits and removes per pose (`losses.render.contrast_fit`): the estimate read as `k d^a`, not only
+    `k d`. 0: scale invariance only."""
     lr_trans_mm: float = 0.5
     """Adam learning rate of the translation part (mm per step, roughly)."""
     lr_rot_rad: float = 0.04
@@ -135,6 +140,10 @@ class RefinerConfig:
     start_angles_rad: tuple[float, ...] = (0.25, 0.5)
     """extra starts: the initial pose turned by +-a about the camera x and y axes for each a
     (4 starts per angle), besides the initial pose itself."""
+    start_axial_mm: tuple[float, ...] = ()
+    """extra starts: the initial pose moved by +-s (mm) along its own optical axis for each s (2
+    starts per distance). In a wide straight tube the depth fixes the position along the axis only
+    through the far end, and the loss has local minima along it."""
     keep_starts: int = 1
     """hypotheses carried past the first level, best first (0: all)."""
     select: Literal["visited", "final"] = "visited"
@@ -153,6 +162,10 @@ class RefinerConfig:
             raise ValueError("sizes must be >= 8 px, steps >= 0 and repeats >= 1")
         if not (self.prior_rot >= 0 and self.prior_trans >= 0):
             raise ValueError("prior_rot and prior_trans must be >= 0")
+        if not 0 <= self.contrast_fit < 1:
+            raise ValueError("contrast_fit must be in [0, 1)")
+        if any(not (math.isfinite(s) and s > 0) for s in self.start_axial_mm):
+            raise ValueError("start_axial_mm must hold finite distances > 0 (mm)")
 
     @classmethod
     def paper(cls, **overrides) -> "RefinerConfig":
@@ -403,7 +416,7 @@ class Objective:
         if cfg.render_loss == "msssim":
             return msssim_render_loss(depth, valid, level.target, level.target_valid, sigma=cfg.msssim_sigma)
         return logdepth_render_loss(depth, valid, level.target, level.target_valid,
-                                    delta=cfg.huber_delta, miss=cfg.miss_residual)
+                                    delta=cfg.huber_delta, miss=cfg.miss_residual, contrast=cfg.contrast_fit)
 
     def _sdf_value(self, T: torch.Tensor) -> torch.Tensor:
         return sample_sdf(T[:, :3, 3], self.scene.sdf, self.scene.world_to_index)
@@ -426,7 +439,7 @@ class Objective:
         with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
         cfg, level = self.config, self.level
         B = dr.depth.shape[0]
-        r, common, union = logdepth_residual(dr.depth, valid, level.target, level.target_valid)
+        r, common, union = logdepth_residual(dr.depth, valid, level.target, level.target_valid, cfg.contrast_fit)
         cm = common.to(r.dtype)
         J = dr.jacobian / torch.where(common, dr.depth, torch.ones_like(dr.depth))[..., None]
         J = (J - (_masked_mean_vec(J, cm))[:, None, None]) * cm[..., None]
@@ -565,7 +578,8 @@ class Refiner:
                       for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
-        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad))  # (B, 4, 4)
+        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad),
+                    tuple(s for s in cfg.start_axial_mm if s <= cfg.max_translation_mm))  # (B, 4, 4)
         if starts is not None:
             extra = _as_pose(starts).reshape(-1, 4, 4)
             T = torch.cat([T, extra[final.in_trust_region(extra)]])
@@ -663,8 +677,9 @@ def _lm_step(grad: torch.Tensor, hess: torch.Tensor, lam: torch.Tensor, max_mm: 
     return xi * scale[:, None]
 
 
-def _starts(T0: torch.Tensor, angles: tuple[float, ...]) -> torch.Tensor:
-    """`(1 + 4 len(angles), 4, 4)`: T0, then T0 exp(+-a e_x) and T0 exp(+-a e_y) (camera axes) per angle."""
+def _starts(T0: torch.Tensor, angles: tuple[float, ...], axial_mm: tuple[float, ...] = ()) -> torch.Tensor:
+    """`(1 + 4 len(angles) + 2 len(axial_mm), 4, 4)`: T0, then T0 exp(+-a e_x) and T0 exp(+-a e_y)
+    (camera axes) per angle, then T0 moved by +-s mm along its optical axis (camera z) per distance."""
     xis = [torch.zeros(6, dtype=T0.dtype)]
     for a in angles:
         for axis in (3, 4):
@@ -672,6 +687,11 @@ def _starts(T0: torch.Tensor, angles: tuple[float, ...]) -> torch.Tensor:
                 xi = torch.zeros(6, dtype=T0.dtype)
                 xi[axis] = sign * a
                 xis.append(xi)
+    for s in axial_mm:
+        for sign in (1.0, -1.0):
+            xi = torch.zeros(6, dtype=T0.dtype)
+            xi[2] = sign * s
+            xis.append(xi)
     return T0[None] @ se3_exp(torch.stack(xis))
 
 
