@@ -15,13 +15,16 @@ its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shippe
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
-the pose head's steps per round (default: the head's own). Everything else is the shipped
+the pose head's steps per round (default: the head's own); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
+fields that replace `diffrend-best`'s (e.g. `{"contrast_fit": 0.15}`). Everything else is the shipped
 `diffrend-best` / `bronchopt` / `track-refiner`.
 """
 
 from __future__ import annotations
 
+import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 from bronchopt.models.checkpoint import WEIGHTS_DIR
@@ -56,9 +59,17 @@ def _estimator():
     return load_depth_estimator(os.environ.get("BRONCHOPT_DEPTH_NET") or None, None if tta is None else int(tta))
 
 
+def _refiner_overrides() -> dict:
+    """`BRONCHOPT_REFINER`: JSON `RefinerConfig` fields that replace the method's own (lists become tuples)."""
+    text = os.environ.get("BRONCHOPT_REFINER")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(text).items()} if text else {}
+
+
 def diffrend_best() -> DiffRendMethod:
-    """`diffrend-best` with the environment's depth network and gate (see the module docstring)."""
-    return DiffRendMethod(**VARIANTS["diffrend-best"], estimator=_estimator(), verifier=_verifier())
+    """`diffrend-best` with the environment's depth network, gate and refiner settings (see the module docstring)."""
+    args = dict(VARIANTS["diffrend-best"])
+    args["config"] = replace(args["config"], **_refiner_overrides())
+    return DiffRendMethod(**args, estimator=_estimator(), verifier=_verifier())
 
 
 def bronchopt() -> pipeline.BronchOptPipeline:

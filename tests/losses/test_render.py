@@ -9,6 +9,7 @@ import torch
 from pytorch_msssim import ms_ssim
 
 from bronchopt.losses.render import (
+    contrast_fit,
     huber,
     logdepth_render_loss,
     ms_ssim_settings,
@@ -66,3 +67,22 @@ def test_logdepth_loss_charges_pixels_seen_by_one_map_only():
     assert float(logdepth_render_loss(torch.zeros_like(d), nothing, d, v)) == pytest.approx(
         float(huber(torch.tensor(1.0), 0.2)))
     assert torch.isfinite(logdepth_render_loss(torch.zeros_like(d), nothing, torch.zeros_like(d), nothing)).all()
+
+
+def test_contrast_fit_removes_a_power_law_of_the_target_within_its_clamp():
+    d, v = _depth_pair()
+    other, _ = _depth_pair(1)
+    # an estimate k d^a: free for |a - 1| within the clamp, charged as before when the fit is off
+    for a in (0.9, 1.08, 1.15):
+        stretched = 3.0 * d ** a
+        assert float(logdepth_render_loss(d, v, stretched, v, contrast=0.15)) == pytest.approx(0.0, abs=1e-12)
+        assert float(logdepth_render_loss(d, v, stretched, v)) > 1e-5
+    # beyond the clamp only the clamp's share is removed
+    x = torch.log(d) - torch.log(d).mean()
+    slope = contrast_fit(x, 1.3 * x, v, 0.15)
+    assert float(slope) == pytest.approx(1.15)
+    assert float(logdepth_render_loss(d, v, d ** 1.3, v, contrast=0.15)) > 0
+    # a flat render or an empty overlap fits nothing (slope 1), and a real mismatch still costs
+    assert float(contrast_fit(torch.zeros_like(x), x, v, 0.15)) == 1.0
+    assert float(contrast_fit(x, x, torch.zeros_like(v), 0.15)) == 1.0
+    assert float(logdepth_render_loss(d, v, other, v, contrast=0.15)) > 0.002

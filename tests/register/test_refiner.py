@@ -131,6 +131,45 @@ def test_bad_configs_and_inputs_are_errors(small_case, renderer, refiner, camera
         refiner.refine(np.full((4, 4), np.nan), np.ones((camera.height, camera.width)), camera)
 
 
+def test_axial_starts_lie_on_the_optical_axis_and_reach_a_pose_along_a_tube(small_case, renderer, camera):
+    from bronchopt.register.refiner import _starts
+
+    T0 = torch.as_tensor(centerline_poses(small_case, n=1, seed=5)[0])
+    S = _starts(T0, (), (2.0, 5.0)).numpy()
+    assert S.shape == (5, 4, 4)
+    offsets = S[:, :3, 3] - T0[:3, 3].numpy()
+    np.testing.assert_allclose(offsets, np.outer([0, 2, -2, 5, -5], T0[:3, 2].numpy()), atol=1e-9)
+    np.testing.assert_allclose(S[:, :3, :3], np.repeat(T0[None, :3, :3].numpy(), 5, 0), atol=1e-12)
+    with pytest.raises(ValueError, match="start_axial_mm"):
+        RefinerConfig(start_axial_mm=(0.0,))
+    with pytest.raises(ValueError, match="contrast_fit"):
+        RefinerConfig(contrast_fit=1.0)
+    # a start 4 mm behind the truth along its own axis: the axial starts can only make the result better
+    T_gt = centerline_poses(small_case, n=1, seed=6)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T_back = T_gt.copy()
+    T_back[:3, 3] -= 4.0 * T_gt[:3, 2]
+    plain = Refiner(renderer, small_case.sdf, RefinerConfig(start_angles_rad=(), sizes=(24,), steps=(2,))).refine(T_back, d, camera)
+    axial = Refiner(renderer, small_case.sdf, RefinerConfig(start_angles_rad=(), sizes=(24,), steps=(2,),
+                                                            start_axial_mm=(4.0,))).refine(T_back, d, camera)
+    assert translation_error_mm(plain.pose, T_gt) > 1.0  # the one start stays in the valley (2.3 mm)
+    assert translation_error_mm(axial.pose, T_gt) < 0.5
+    assert axial.losses.min() <= plain.losses.min() + 1e-12
+
+
+def test_the_contrast_fit_makes_a_stretched_depth_estimate_harmless(small_case, renderer, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=3)[0]
+    d = true_depth(renderer, T_gt, camera)
+    stretched = np.where(d > 0, 2.0 * np.where(d > 0, d, 1.0) ** 1.1, 0.0)
+    T0 = _perturb(T_gt, 1.5, 0.05, np.random.default_rng(3))
+    fitted = Refiner(renderer, small_case.sdf, RefinerConfig(contrast_fit=0.15)).refine(T0, stretched, camera)
+    truth = Refiner(renderer, small_case.sdf, RefinerConfig()).refine(T0, d, camera)
+    nofit = Refiner(renderer, small_case.sdf, RefinerConfig()).refine(T0, stretched, camera)
+    assert translation_error_mm(nofit.pose, T_gt) > 0.2  # the power law moves the plain refiner (0.34 mm)
+    assert translation_error_mm(fitted.pose, T_gt) < 0.3
+    assert translation_error_mm(fitted.pose, truth.pose) < 0.3
+
+
 def test_trust_region_bounds_every_visited_pose(small_case, renderer, camera):
     ref = Refiner(renderer, small_case.sdf, RefinerConfig(max_rotation_rad=0.3, max_translation_mm=1.0))
     T_gt = centerline_poses(small_case, n=1, seed=8)[0]
