@@ -116,7 +116,8 @@ VARIANTS: dict[str, tuple] = {
     "s7-axial-pull-0.05": (DEFAULT_METHOD, {"axial_pull": 0.05}),
     # the default of rounds 1-4 (before session 7 made `axial_pull` 0.05 the default)
     "s6-default": (DEFAULT_METHOD, {"axial_pull": 0.0}),
-    "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all"), _s2(rotation_gate=float("inf"))),
+    "rot-locked": (_refiner(prior_rot=100.0, prior_levels="all", contrast_fit=0.0, start_axial_mm=()),
+                   _s2(rotation_gate=float("inf"))),
     # session 4: a leak towards the tracker's pose on every registered frame (`tracker_pull`)
     "pull-0.02": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.02}),
     "pull-0.05": (DEFAULT_METHOD, {**SESSION3, "tracker_pull": 0.05}),
@@ -131,18 +132,29 @@ VARIANTS: dict[str, tuple] = {
     "no-lumen-carry-pull-0.1-rot-tracker": (DEFAULT_METHOD, {"tracker_pull": 0.1}),
     # session 11: the estimate's log-depth exponent fitted per pose (`contrast_fit`), and starts moved
     # along the optical axis (`start_axial_mm`) with a step budget that lets them be kept
-    "s11-cf": (_refiner(contrast_fit=0.15), {}),
-    "s11-cf-ax3": (_refiner(contrast_fit=0.15, start_axial_mm=(3.0,)), {}),
+    "s11-cf": (_refiner(contrast_fit=0.15, start_axial_mm=()), {"max_step_mm": 3.0}),
+    "s11-cf-ax3": (_refiner(contrast_fit=0.15, start_axial_mm=(3.0,)), {"max_step_mm": 3.0}),
     "s11-cf-ax36-step6": (_refiner(contrast_fit=0.15, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
-    "s11-ax36-step6": (_refiner(start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    "s11-ax36-step6": (_refiner(contrast_fit=0.0, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
     "s11-cf10-ax36-step6": (_refiner(contrast_fit=0.10, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    # the rule's choice, the default since session 11
     "s11-cf25-ax36-step6": (_refiner(contrast_fit=0.25, start_axial_mm=(3.0, 6.0)), {"max_step_mm": 6.0}),
+    # session 11's speed follow-up: the same, the result picked among the finest level's iterates
+    "s11-cf25-ax36-step6-final": (_refiner(contrast_fit=0.25, start_axial_mm=(3.0, 6.0), select="final"),
+                                  {"max_step_mm": 6.0}),
 }
+SESSION10_REFINER = dict(contrast_fit=0.0, start_axial_mm=())
+"""The session-10 tracking refiner's settings that session 11 changed (with `max_step_mm` 3)."""
 for _name, (_method, _overrides) in VARIANTS.items():
     # every variant measured before session 7 made `axial_pull` 0.05 the default keeps 0, so that its
     # row reproduces; "default" follows the code
     if _name != "default" and "axial_pull" not in _overrides:
         _overrides["axial_pull"] = 0.0
+    # likewise every variant measured before session 11 keeps its refiner and `max_step_mm` 3
+    if _name != "default" and not _name.startswith("s11-"):
+        _overrides.setdefault("max_step_mm", 3.0)
+        if _method == DEFAULT_METHOD:
+            VARIANTS[_name] = (_refiner(**SESSION10_REFINER), _overrides)
 
 
 def _parse_sequence(spec: str) -> tuple[str, int, float, float]:

@@ -13,8 +13,10 @@ error budget (`max_correction_mm` / `max_correction_rad` from the tracker pose).
 its prior; `reanchor_after` rejected frames in a row, or a prior outside the tracker's error budget,
 make the frame start from the tracker again. On an anchored frame the correction along the airway's
 axis is not trusted (`anchor_axial_gain`): in a tube the depth does not fix it. Every prior and every
-kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). On later frames the
-step along the axis is kept only where the verifier prefers it (`axial_gate`, `gate_correction`: the
+kept pose is moved into the lumen, `lumen_margin_mm` from the wall (`into_lumen`). The tracking refiner
+fits the estimate's depth contrast (a power law) per pose and also starts along the optical axis
+(`TRACK_REFINER`), because a wide tube fixes the position along it only by its far end. On later
+frames the step along the axis is kept only where the verifier prefers it (`axial_gate`, `gate_correction`: the
 method's own verifier, `judge()`, scores the result with and without it). The rotation is the
 tracker's (`rotation_gate` inf): one frame's depth does not observe it, and the running mean of many
 frames' rotations (`rotation_mean`, for methods without a verifier) is only as good as their bias,
@@ -72,8 +74,10 @@ class TrackingConfig:
     `reanchor_after` such frames threw the correction away (BENCHMARKS.md "Tracking, session 2")."""
     reanchor_after: int = 5
     """this many rejected frames in a row re-anchor the next frame to the tracker."""
-    max_step_mm: float = 3.0
-    """largest accepted correction of the prior's camera centre (mm) on a non-anchored frame."""
+    max_step_mm: float = 6.0
+    """largest accepted correction of the prior's camera centre (mm) on a non-anchored frame. 6 (3
+    until session 11) so that a start moved 6 mm along the axis (`TRACK_REFINER`'s `start_axial_mm`)
+    can be kept; chosen with it (BENCHMARKS.md "Session 11")."""
     max_step_rad: float = 0.15
     """largest accepted rotation of the prior (rad) on a non-anchored frame."""
     max_anchor_mm: float = 15.0
@@ -568,8 +572,15 @@ def track_frames(frames: Callable[[int], np.ndarray], times: np.ndarray, tracker
     return records
 
 
-TRACK_REFINER = dict(start_angles_rad=(), sizes=(24, 64), steps=(4, 4))
-"""`RefinerConfig` settings of `track-refiner` (the rest are the refiner's defaults)."""
+TRACK_REFINER = dict(start_angles_rad=(), sizes=(24, 64), steps=(4, 4), contrast_fit=0.25, start_axial_mm=(3.0, 6.0))
+"""`RefinerConfig` settings of `track-refiner` (the rest are the refiner's defaults). Session 11
+(BENCHMARKS.md "Session 11: the trachea walk …"): the estimate's log-depth exponent is fitted and
+removed per pose up to ±0.25 (`contrast_fit`), and the prior is also started 3 and 6 mm forwards and
+back along its optical axis (`start_axial_mm`; with `TrackingConfig.max_step_mm` 6). A depth estimate
+stretched by a power law reads a tube's far end too far or too near, and only the far end fixes the
+position along a wide tube, where the loss also has local minima along the axis. Chosen on 32 phantom
+cells by "below the tracker on every cell, then the lowest mean ATE RMSE": 1.942 mm against 2.072 for
+the session-10 settings (clean cells 0.882 against 0.927)."""
 
 
 def track_refiner(estimator=None, **overrides):

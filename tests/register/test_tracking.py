@@ -88,7 +88,7 @@ def test_low_confidence_keeps_the_prior_and_reanchors(small_case, camera):
 
 
 def test_large_steps_are_refused(small_case, camera):
-    _, recs = _run(small_case, camera, _Shift(shift=5.0), n=4, config=TrackingConfig(max_anchor_mm=6.0))
+    _, recs = _run(small_case, camera, _Shift(shift=5.0), n=4, config=TrackingConfig(max_anchor_mm=6.0, max_step_mm=3.0))
     assert recs[0].accepted and [r.reason for r in recs[1:]] == ["step too large"] * 3
 
 
