@@ -253,7 +253,7 @@ class DiffRendMethod:
 VARIANTS: dict[str, dict] = {
     "diffrend": dict(config=RefinerConfig.paper(), depth="estimate"),
     "diffrend-best": dict(config=RefinerConfig.search(), depth="estimate", hypotheses=HypothesisConfig()),
-    "diffrend-oracle": dict(config=RefinerConfig.search(), depth="oracle", hypotheses=HypothesisConfig()),
+    "diffrend-oracle": dict(config=RefinerConfig.search(contrast_fit=0.0), depth="oracle", hypotheses=HypothesisConfig()),
 }
 """The DiffRend methods (see the module docstring): name -> `DiffRendMethod` arguments."""
 

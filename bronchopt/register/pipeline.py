@@ -279,7 +279,8 @@ VARIANTS: dict[str, dict] = {
     "bronchopt-untuned-mlp-diffrend": dict(encoder="untuned", head="mlp", refine=True),
     "bronchopt-untuned-mlp": dict(encoder="untuned", head="mlp", refine=False),
     # the full pipeline with the true depth as the refiner's and verifier's evidence (an upper bound)
-    "bronchopt-oracle": dict(encoder="tuned", head="poseopt", refine=True, depth="oracle"),
+    "bronchopt-oracle": dict(encoder="tuned", head="poseopt", refine=True, depth="oracle",
+                             refiner=RefinerConfig.search(contrast_fit=0.0)),
 }
 """The shipped pipeline methods: name -> `shipped_pipeline` arguments."""
 

@@ -190,8 +190,13 @@ class RefinerConfig:
         result among the finest level's iterates and T_init (`select="final"`), not every iterate,
         and turns T_init by +-0.25 rad only (5 rotation starts, not 9: with the hypotheses the 0.5 rad
         ones never won on the phantoms; dropping all rotation starts made more pairs worse).
-        (`benchmarks/bench_search.py`, BENCHMARKS.md "Search, latency and the field-of-view mask".)"""
-        return cls(**{"prior_rot": 0.02, "select": "final", "start_angles_rad": (0.25,), **overrides})
+        (`benchmarks/bench_search.py`, BENCHMARKS.md "Search, latency and the field-of-view mask".)
+        Since session 11 it also fits the estimate's log-depth exponent within 1 ± 0.15
+        (`contrast_fit`): on 3,360 phantom pairs of four groups `diffrend-best`'s mean error fell
+        0.691 → 0.591 mm and 0.1119 → 0.1020 rad at the same share made worse (BENCHMARKS.md "Session
+        11"). The oracle methods, whose true depth has no power law to remove, set it to 0."""
+        return cls(**{"prior_rot": 0.02, "select": "final", "start_angles_rad": (0.25,), "contrast_fit": 0.15,
+                      **overrides})
 
     def with_(self, **changes) -> "RefinerConfig":
         return replace(self, **changes)

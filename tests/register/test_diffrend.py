@@ -35,7 +35,9 @@ def bench(small_case_dir, tmp_path_factory):
 def test_methods_are_registered_and_load_nothing_until_used():
     assert {"diffrend", "diffrend-best", "diffrend-oracle"} <= set(available_methods())
     paper, best, oracle = (make_method(n) for n in ("diffrend", "diffrend-best", "diffrend-oracle"))
-    assert paper.config == RefinerConfig.paper() and best.config == RefinerConfig.search() == oracle.config
+    assert paper.config == RefinerConfig.paper() and best.config == RefinerConfig.search()
+    # the oracle's true depth has no power law to remove: the same search without the contrast fit
+    assert best.config.contrast_fit > 0 and oracle.config == RefinerConfig.search(contrast_fit=0.0)
     assert not paper.needs_true_depth and not best.needs_true_depth and oracle.needs_true_depth
     assert paper.depth._estimator is None and best.depth._estimator is None
 

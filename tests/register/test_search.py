@@ -4,6 +4,8 @@ but the cost."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -73,7 +75,9 @@ def test_decide_renders_only_the_unknown_scores(small_case, renderer, camera):
 
 @pytest.mark.parametrize("name", ["diffrend-best", "diffrend-oracle"])
 def test_the_hypothesis_methods_use_the_search_refiner(name):
-    assert VARIANTS[name]["config"] == RefinerConfig.search()
+    # the oracle keeps everything of the search but the contrast fit (the true depth has no power law)
+    assert replace(VARIANTS[name]["config"], contrast_fit=0.0) == RefinerConfig.search(contrast_fit=0.0)
+    assert (VARIANTS[name]["config"].contrast_fit > 0) == (name == "diffrend-best")
     assert RefinerConfig.search().prior_rot < RefinerConfig().prior_rot
 
 
