@@ -144,6 +144,11 @@ class RefinerConfig:
     """extra starts: the initial pose moved by +-s (mm) along its own optical axis for each s (2
     starts per distance). In a wide straight tube the depth fixes the position along the axis only
     through the far end, and the loss has local minima along it."""
+    start_axial_clearance_mm: float = 0.0
+    """the axial starts are made only where the initial camera centre is at least this far (mm) from
+    the airway wall (CT SDF <= -clearance): in a wide airway, where the far end alone fixes the
+    position along the axis, and not in a narrow one, where a start several mm along the axis can
+    cross a carina into the wrong branch. 0: everywhere inside the lumen and beyond."""
     keep_starts: int = 1
     """hypotheses carried past the first level, best first (0: all)."""
     select: Literal["visited", "final"] = "visited"
@@ -164,6 +169,8 @@ class RefinerConfig:
             raise ValueError("prior_rot and prior_trans must be >= 0")
         if not 0 <= self.contrast_fit < 1:
             raise ValueError("contrast_fit must be in [0, 1)")
+        if not self.start_axial_clearance_mm >= 0:
+            raise ValueError("start_axial_clearance_mm must be >= 0 (mm)")
         if any(not (math.isfinite(s) and s > 0) for s in self.start_axial_mm):
             raise ValueError("start_axial_mm must hold finite distances > 0 (mm)")
 
@@ -583,8 +590,11 @@ class Refiner:
                       for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
-        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad),
-                    tuple(s for s in cfg.start_axial_mm if s <= cfg.max_translation_mm))  # (B, 4, 4)
+        axial = tuple(s for s in cfg.start_axial_mm if s <= cfg.max_translation_mm)
+        if axial and cfg.start_axial_clearance_mm > 0:
+            clearance = -float(sample_sdf(T0[None, :3, 3], self.scene.sdf, self.scene.world_to_index)[0])
+            axial = axial if clearance >= cfg.start_axial_clearance_mm else ()
+        T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad), axial)  # (B, 4, 4)
         if starts is not None:
             extra = _as_pose(starts).reshape(-1, 4, 4)
             T = torch.cat([T, extra[final.in_trust_region(extra)]])
