@@ -145,6 +145,9 @@ VARIANTS: dict[str, tuple] = {
     # session 11, round 2: the axial starts only where the camera is this far from the wall
     "s11-clear3": (_refiner(start_axial_clearance_mm=3.0), {}),
     "s11-clear4.5": (_refiner(start_axial_clearance_mm=4.5), {}),
+    # session 11, round 3: a smaller step budget with the axial starts
+    "s11-step3": (_refiner(), {"max_step_mm": 3.0}),
+    "s11-step4.5": (_refiner(), {"max_step_mm": 4.5}),
 }
 SESSION10_REFINER = dict(contrast_fit=0.0, start_axial_mm=())
 """The session-10 tracking refiner's settings that session 11 changed (with `max_step_mm` 3)."""
