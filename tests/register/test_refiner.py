@@ -152,16 +152,21 @@ def test_axial_starts_lie_on_the_optical_axis_and_reach_a_pose_along_a_tube(smal
     plain = Refiner(renderer, small_case.sdf, RefinerConfig(start_angles_rad=(), sizes=(24,), steps=(2,))).refine(T_back, d, camera)
     axial = Refiner(renderer, small_case.sdf, RefinerConfig(start_angles_rad=(), sizes=(24,), steps=(2,),
                                                             start_axial_mm=(4.0,))).refine(T_back, d, camera)
-    # the clearance keeps the axial starts to wide airways: none at more than the lumen's radius
+    assert translation_error_mm(plain.pose, T_gt) > 1.0  # the one start stays in the valley (2.3 mm)
+    assert translation_error_mm(axial.pose, T_gt) < 0.5
+    assert axial.losses.min() <= plain.losses.min() + 1e-12
+
+
+def test_the_clearance_keeps_the_axial_starts_to_wide_airways(small_case, renderer, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=6)[0]
+    d = true_depth(renderer, T_gt, camera)
+    # no steps: the visited poses are the starts (and the best repeated); none beyond the lumen's radius
     cfg = dict(start_angles_rad=(), sizes=(24,), steps=(0,), start_axial_mm=(1.0,))
     everywhere = Refiner(renderer, small_case.sdf, RefinerConfig(**cfg)).refine(T_gt, d, camera)
     wide_only = Refiner(renderer, small_case.sdf, RefinerConfig(**cfg, start_axial_clearance_mm=50.0)).refine(T_gt, d, camera)
     assert len(everywhere.trajectory) >= 3 and len(wide_only.trajectory) <= 2
     with pytest.raises(ValueError, match="clearance"):
         RefinerConfig(start_axial_clearance_mm=-1.0)
-    assert translation_error_mm(plain.pose, T_gt) > 1.0  # the one start stays in the valley (2.3 mm)
-    assert translation_error_mm(axial.pose, T_gt) < 0.5
-    assert axial.losses.min() <= plain.losses.min() + 1e-12
 
 
 def test_the_contrast_fit_makes_a_stretched_depth_estimate_harmless(small_case, renderer, camera):
