@@ -16,7 +16,8 @@ verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_REL
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the head's own); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
-fields that replace `diffrend-best`'s (e.g. `{"contrast_fit": 0.15}`). Everything else is the shipped
+fields that replace `diffrend-best`'s (e.g. `{"contrast_fit": 0.15}`); `BRONCHOPT_PIPELINE`: JSON
+`PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`). Everything else is the shipped
 `diffrend-best` / `bronchopt` / `track-refiner`.
 """
 
@@ -76,8 +77,9 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     """`bronchopt` with the environment's encoder / pose-head folder and gate (see the module docstring)."""
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
-    return pipeline.shipped_pipeline(**pipeline.VARIANTS["bronchopt"], weights=weights, verifier=_verifier(),
-                                     pose_steps=None if steps is None else int(steps))
+    changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
+    return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
+                                     verifier=_verifier(), pose_steps=None if steps is None else int(steps))
 
 
 def track_refiner() -> DiffRendMethod:

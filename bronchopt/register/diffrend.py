@@ -155,15 +155,19 @@ class CaseParts:
         return self.verifier.same_as_refiner and not ref.prior_at(len(ref.config.sizes) - 1)
 
     def refine(self, evidence: Evidence, camera: Camera, T_start: np.ndarray | None = None,
-               hypotheses: bool = True, starts: tuple[np.ndarray | None, float] | None = None) -> RefineResult:
+               hypotheses: bool = True, starts: tuple[np.ndarray | None, float] | None = None,
+               extra: np.ndarray | None = None) -> RefineResult:
         """The refiner from `T_start (4, 4)` (default `evidence.T_init`) and, if `hypotheses`, the
         hypotheses near `T_init`; its timings gain `hypotheses_s`, its `scale` the frame's score scale
         from the hypotheses (`starts`). `starts`: the `(kept, scale)` of an earlier `starts()` call on
-        the same evidence (the pipeline scores them beside its networks), used instead of scoring again."""
+        the same evidence (the pipeline scores them beside its networks), used instead of scoring again.
+        `extra (E, 4, 4)`: more starts (e.g. the pose head's proposal), placed before the hypotheses."""
         t0 = time.perf_counter()
         if starts is None:
             starts = self.starts(evidence, camera) if hypotheses else (None, float("nan"))
         starts, scale = starts
+        if extra is not None:
+            starts = extra if starts is None else np.concatenate([extra, starts])
         t1 = time.perf_counter()
         T0 = evidence.T_init if T_start is None else T_start
         # LM needs no autograd (analytic Jacobians), and the result leaves as numpy: inference mode,

@@ -8,6 +8,8 @@ a closed loop, and the ablations of the paper's Table 3.
         d_k = render(T);  F_d = E(d_k)               re-rendered at the current pose every round
         steps = PoseOpt(F_I, F_d, d_k, T)  (i steps) paper i = 3 (the MLP head: 1, single shot)
         R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner
+                                           (`anchor="current"`: DiffRend(T, d_e) with steps[-1]
+                                           one more start)
         T = verifier.decide([T, *steps, R])          replaces T only if the verifier prefers a candidate
     every intermediate pose goes into the trajectory
 
@@ -58,6 +60,7 @@ import torch
 from torch import nn
 
 from bronchopt.case import Case
+from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.images import depth_to_input, resize_rgb, rgb_to_input, rgb_to_tensor
@@ -86,6 +89,11 @@ class PipelineConfig:
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
+        anchor: what the refiner is anchored at each round, i.e. its first start and the pose its
+            tracker prior, trust region and rotation starts refer to. `head` (the paper's loop): the
+            head's last step. `current`: the round's current pose (`T_init` in the first round, the
+            tracked pose), with the head's last step one more start beside the hypotheses; the
+            refiner then sees every start `diffrend-best` sees, and the head's proposal too.
         overlap: run the frame's depth estimate and the first round's hypothesis scoring on a second
             thread, beside the encoder and the first round's pose head (they do not depend on each
             other): the same numbers, lower latency where a second core is free (a live system, one
@@ -99,9 +107,11 @@ class PipelineConfig:
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
+    anchor: Literal["head", "current"] = "head"
     overlap: bool = False
 
     def __post_init__(self) -> None:
+        check_literals(self)
         if self.rounds < 1 or (self.pose_steps is not None and self.pose_steps < 0):
             raise ValueError("rounds must be >= 1 and pose_steps >= 0")
 
@@ -223,14 +233,16 @@ class BronchOptPipeline:
             trajectory += steps
             if cfg.refine:
                 with timer("refine_s"):
-                    start = steps[-1] if steps else T  # candidates[len(steps)]
-                    result = parts.refine(evidence, camera, T_start=start, hypotheses=k == 0,
-                                          starts=hyp if k == 0 else None)
+                    # the refiner's anchor: candidates[at] (the head's last step, or the current pose)
+                    at = 0 if cfg.anchor == "current" or not steps else len(steps)
+                    extra = np.stack(steps[-1:]) if at == 0 and steps else None
+                    result = parts.refine(evidence, camera, T_start=candidates[at], hypotheses=k == 0,
+                                          starts=hyp if k == 0 else None, extra=extra)
                 if k == 0:  # later rounds have no hypotheses, hence no scale of their own (NaN)
                     scale = result.scale
                 C, kn = parts.candidates(result)
                 if parts.scores_are_losses:
-                    known[len(steps)] = result.losses[0]
+                    known[at] = result.losses[0]
                 candidates += list(C)
                 known += list(kn)
                 trajectory += list(result.trajectory[1:])

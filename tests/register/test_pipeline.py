@@ -4,6 +4,8 @@ the shipped methods' registration."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -15,9 +17,10 @@ from bronchopt.models.encoder import BronchoEncoder, EncoderConfig
 from bronchopt.models.pose_mlp import PoseMLP, PoseMLPConfig
 from bronchopt.models.pose_net import PoseNet, PoseNetConfig
 from bronchopt.register.base import Frame, available_methods, check_result
+from bronchopt.register.diffrend import DiffRendMethod
 from bronchopt.register.pipeline import BronchOptPipeline, PipelineConfig
 from bronchopt.register.refiner import RefinerConfig
-from bronchopt.register.verify import Evidence
+from bronchopt.register.verify import Evidence, VerifierConfig
 from tests.register.test_diffrend import shading_depth
 
 torch.set_num_threads(1)
@@ -155,3 +158,46 @@ def test_overlap_gives_the_same_registration_on_a_second_thread(bench):
     blank = Frame(case=frame.case, frame_id=frame.frame_id, rgb=np.zeros_like(frame.rgb))
     res = pipe.register(blank, case.anatomy(), pair.T_init, case.camera)
     assert np.array_equal(res.pose, pair.T_init) and res.confidence == 0.0
+
+
+class _FixedHead(torch.nn.Module):
+    """A pose head that proposes one fixed pose, whatever the frame."""
+
+    def __init__(self, T: np.ndarray) -> None:
+        super().__init__()
+        self.T = torch.tensor(np.array(T), dtype=torch.float64)
+        self.config = SimpleNamespace(steps=1)
+
+    def iterate_features(self, F_I, F_d, d_k, T, camera, steps=None):
+        return SimpleNamespace(poses=[self.T[None]])
+
+
+def test_anchor_current_adds_the_heads_proposal_to_the_starts_of_diffrend(bench):
+    """`anchor="current"`: the refiner is anchored at T_init and the head's step is one more start.
+    A proposal at the truth wins; a proposal beyond the refiner's trust region is dropped, and the
+    registration is then exactly `DiffRendMethod`'s from the same starts."""
+    enc, _ = _random("poseopt")
+    frame, case, pair = _oracle_frame(bench)
+    T_true, anatomy = case.poses[pair.frame_id], case.anatomy()
+    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor="current")
+    res = BronchOptPipeline(enc, _FixedHead(T_true), 32, config).register(frame, anatomy, pair.T_init, case.camera)
+    assert np.linalg.norm(res.pose[:3, 3] - T_true[:3, 3]) < 0.05
+
+    trust = FAST_REFINER.with_(max_translation_mm=2.0)
+    away = pair.T_init.copy()
+    away[:3, 3] += 5.0 * (pair.T_init[:3, 3] - T_true[:3, 3]) / np.linalg.norm(pair.T_init[:3, 3] - T_true[:3, 3])
+    ungated = VerifierConfig(max_score=float("inf"))
+    results = {}
+    for anchor in ("current", "head"):
+        pipe = BronchOptPipeline(enc, _FixedHead(away), 32, config.with_(refiner=trust, anchor=anchor, verifier=ungated))
+        results[anchor] = pipe.register(frame, anatomy, pair.T_init, case.camera)
+    alone = DiffRendMethod(trust, depth="oracle", verifier=ungated).register(frame, anatomy, pair.T_init, case.camera)
+    np.testing.assert_array_equal(results["current"].pose, alone.pose)
+    assert not np.allclose(alone.pose, pair.T_init)  # the refiner did move
+    # anchored at the head's step (the paper's loop), the refiner's trust region is around that step
+    assert not np.allclose(results["head"].pose, alone.pose, atol=1e-6)
+
+
+def test_anchor_is_checked():
+    with pytest.raises(ValueError, match="anchor"):
+        PipelineConfig(anchor="tracker")
