@@ -17,7 +17,7 @@
     (> 1 mm or > 0.05 rad) of `diffrend-best`/`diffrend-oracle` under named search settings (`CONFIGS`).
 (latency) Per-frame wall time and each stage's median of the registered methods, one torch thread
     (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
-    estimate and the hypotheses, i.e. two cores);
+    estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -230,12 +230,15 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
 
     out = {}
     for name in names:
-        base, _, extra = name.partition("+")
+        base, *extras = name.split("+")
         method = make_method(base)
-        if extra == "overlap":  # `PipelineConfig.overlap`: the evidence on a second thread (2 cores)
-            method.config = replace(method.config, overlap=True)
-        elif extra:
-            raise SystemExit(f"unknown method suffix +{extra} (known: +overlap)")
+        for extra in extras:
+            if extra == "overlap":  # `PipelineConfig.overlap`: the evidence on a second thread (2 cores)
+                method.config = replace(method.config, overlap=True)
+            elif extra in ("current", "head"):  # `PipelineConfig.anchor`
+                method.config = replace(method.config, anchor=extra)
+            else:
+                raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

@@ -8,8 +8,8 @@ a closed loop, and the ablations of the paper's Table 3.
         d_k = render(T);  F_d = E(d_k)               re-rendered at the current pose every round
         steps = PoseOpt(F_I, F_d, d_k, T)  (i steps) paper i = 3 (the MLP head: 1, single shot)
         R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner
-                                           (`anchor="current"`: DiffRend(T, d_e) with steps[-1]
-                                           one more start)
+                                           (`anchor="current"`: DiffRend(T, d_e); with
+                                           `other_start` the other pose one more start)
         T = verifier.decide([T, *steps, R])          replaces T only if the verifier prefers a candidate
     every intermediate pose goes into the trajectory
 
@@ -92,7 +92,9 @@ class PipelineConfig:
         anchor: what the refiner is anchored at each round, i.e. its first start and the pose its
             tracker prior, trust region and rotation starts refer to. `head` (the paper's loop): the
             head's last step. `current`: the round's current pose (`T_init` in the first round, the
-            tracked pose), with the head's last step one more start beside the hypotheses; the
+            tracked pose).
+        other_start: the pose the refiner is not anchored at (the head's last step with `anchor="current"`,
+            the current pose with `head`) joins its starts, before the hypotheses. With `current`, the
             refiner then sees every start `diffrend-best` sees, and the head's proposal too.
         overlap: run the frame's depth estimate and the first round's hypothesis scoring on a second
             thread, beside the encoder and the first round's pose head (they do not depend on each
@@ -108,6 +110,7 @@ class PipelineConfig:
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     anchor: Literal["head", "current"] = "head"
+    other_start: bool = False
     overlap: bool = False
 
     def __post_init__(self) -> None:
@@ -235,7 +238,8 @@ class BronchOptPipeline:
                 with timer("refine_s"):
                     # the refiner's anchor: candidates[at] (the head's last step, or the current pose)
                     at = 0 if cfg.anchor == "current" or not steps else len(steps)
-                    extra = np.stack(steps[-1:]) if at == 0 and steps else None
+                    other = len(steps) - at  # the other of (current pose, head's last step)
+                    extra = candidates[other][None] if cfg.other_start and steps else None
                     result = parts.refine(evidence, camera, T_start=candidates[at], hypotheses=k == 0,
                                           starts=hyp if k == 0 else None, extra=extra)
                 if k == 0:  # later rounds have no hypotheses, hence no scale of their own (NaN)

@@ -173,13 +173,14 @@ class _FixedHead(torch.nn.Module):
 
 
 def test_anchor_current_adds_the_heads_proposal_to_the_starts_of_diffrend(bench):
-    """`anchor="current"`: the refiner is anchored at T_init and the head's step is one more start.
+    """`anchor="current", other_start=True`: the refiner is anchored at T_init and the head's step is
+    one more start.
     A proposal at the truth wins; a proposal beyond the refiner's trust region is dropped, and the
     registration is then exactly `DiffRendMethod`'s from the same starts."""
     enc, _ = _random("poseopt")
     frame, case, pair = _oracle_frame(bench)
     T_true, anatomy = case.poses[pair.frame_id], case.anatomy()
-    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor="current")
+    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor="current", other_start=True)
     res = BronchOptPipeline(enc, _FixedHead(T_true), 32, config).register(frame, anatomy, pair.T_init, case.camera)
     assert np.linalg.norm(res.pose[:3, 3] - T_true[:3, 3]) < 0.05
 
@@ -196,6 +197,23 @@ def test_anchor_current_adds_the_heads_proposal_to_the_starts_of_diffrend(bench)
     assert not np.allclose(alone.pose, pair.T_init)  # the refiner did move
     # anchored at the head's step (the paper's loop), the refiner's trust region is around that step
     assert not np.allclose(results["head"].pose, alone.pose, atol=1e-6)
+
+
+@pytest.mark.parametrize("anchor", ["head", "current"])
+def test_other_start_joins_the_refiners_starts(bench, anchor):
+    """With `other_start` the pose the refiner is not anchored at is its second start (FAST_REFINER
+    has no rotation starts and keeps every start): T_init for `head`, the head's step for `current`."""
+    enc, _ = _random("poseopt")
+    frame, case, pair = _oracle_frame(bench)
+    step = case.poses[pair.frame_id]
+    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor=anchor, other_start=True)
+    res = BronchOptPipeline(enc, _FixedHead(step), 32, config).register(frame, case.anatomy(), pair.T_init,
+                                                                        case.camera)
+    np.testing.assert_array_equal(res.trajectory[1], step)  # the head's proposal
+    np.testing.assert_array_equal(res.trajectory[2], pair.T_init if anchor == "head" else step)
+    alone = BronchOptPipeline(enc, _FixedHead(step), 32, config.with_(other_start=False))
+    assert not np.array_equal(alone.register(frame, case.anatomy(), pair.T_init, case.camera).trajectory[2],
+                              res.trajectory[2])
 
 
 def test_anchor_is_checked():
