@@ -17,7 +17,8 @@
     (> 1 mm or > 0.05 rad) of `diffrend-best`/`diffrend-oracle` under named search settings (`CONFIGS`).
 (latency) Per-frame wall time and each stage's median of the registered methods, one torch thread
     (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
-    estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`);
+    estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`;
+    `+other` / `+noother`: `PipelineConfig.other_start`);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -237,8 +238,10 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                 method.config = replace(method.config, overlap=True)
             elif extra in ("current", "head"):  # `PipelineConfig.anchor`
                 method.config = replace(method.config, anchor=extra)
+            elif extra in ("other", "noother"):  # `PipelineConfig.other_start`
+                method.config = replace(method.config, other_start=extra == "other")
             else:
-                raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head)")
+                raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

@@ -7,9 +7,8 @@ a closed loop, and the ablations of the paper's Table 3.
     for k in range(rounds):                          paper k = 3
         d_k = render(T);  F_d = E(d_k)               re-rendered at the current pose every round
         steps = PoseOpt(F_I, F_d, d_k, T)  (i steps) paper i = 3 (the MLP head: 1, single shot)
-        R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner
-                                           (`anchor="current"`: DiffRend(T, d_e); with
-                                           `other_start` the other pose one more start)
+        R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner;
+                                           T is one more start (`other_start`, on by default)
         T = verifier.decide([T, *steps, R])          replaces T only if the verifier prefers a candidate
     every intermediate pose goes into the trajectory
 
@@ -95,7 +94,11 @@ class PipelineConfig:
             tracked pose).
         other_start: the pose the refiner is not anchored at (the head's last step with `anchor="current"`,
             the current pose with `head`) joins its starts, before the hypotheses. With `current`, the
-            refiner then sees every start `diffrend-best` sees, and the head's proposal too.
+            refiner then sees every start `diffrend-best` sees, and the head's proposal too. On by
+            default (anchor `head`): on 3,360 phantom pairs it lowered `bronchopt`'s mean error from
+            0.534 to 0.514 mm and 0.1024 to 0.0992 rad, and the share made worse from 2.0 to 1.5 %;
+            anchored at `current` instead, translation rose to 0.547 mm (BENCHMARKS.md "Session 12").
+            The paper's loop (`paper()`) keeps it off.
         overlap: run the frame's depth estimate and the first round's hypothesis scoring on a second
             thread, beside the encoder and the first round's pose head (they do not depend on each
             other): the same numbers, lower latency where a second core is free (a live system, one
@@ -110,7 +113,7 @@ class PipelineConfig:
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     anchor: Literal["head", "current"] = "head"
-    other_start: bool = False
+    other_start: bool = True
     overlap: bool = False
 
     def __post_init__(self) -> None:
@@ -121,7 +124,8 @@ class PipelineConfig:
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
-        base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None)
+        base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None,
+                    anchor="head", other_start=False)
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
