@@ -16,7 +16,8 @@ verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_REL
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the head's own); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
-fields that replace `diffrend-best`'s (e.g. `{"contrast_fit": 0.15}`); `BRONCHOPT_PIPELINE`: JSON
+fields that replace `diffrend-best`'s and `bronchopt`'s (`RefinerConfig.search()`'s, e.g.
+`{"contrast_fit": 0.15}`); `BRONCHOPT_PIPELINE`: JSON
 `PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`). Everything else is the shipped
 `diffrend-best` / `bronchopt` / `track-refiner`.
 """
@@ -32,6 +33,7 @@ from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.models.depth_net import load_depth_estimator
 from bronchopt.register import pipeline
 from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
+from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import VerifierConfig
 
 
@@ -78,6 +80,8 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
+    if os.environ.get("BRONCHOPT_REFINER"):
+        changes["refiner"] = RefinerConfig.search(**_refiner_overrides())
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
                                      verifier=_verifier(), pose_steps=None if steps is None else int(steps))
 
