@@ -84,7 +84,10 @@ class PipelineConfig:
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
         refiner: the refiner's settings (j = its steps); default `RefinerConfig.search()`, the
-            refiner of `diffrend-best`.
+            refiner of `diffrend-best`, carrying two starts past its first level (`keep_starts` 2):
+            with the head's step and `T_init` both starting, that lowered the mean error on 3,360
+            phantom pairs from 0.514 to 0.511 mm at 0.0992 → 0.0994 rad (BENCHMARKS.md "Session 12",
+            round 4; a small gain).
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
@@ -108,7 +111,7 @@ class PipelineConfig:
     rounds: int = 1
     pose_steps: int | None = None
     refine: bool = True
-    refiner: RefinerConfig = field(default_factory=RefinerConfig.search)
+    refiner: RefinerConfig = field(default_factory=lambda: RefinerConfig.search(keep_starts=2))
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
@@ -300,7 +303,7 @@ VARIANTS: dict[str, dict] = {
     "bronchopt-untuned-mlp": dict(encoder="untuned", head="mlp", refine=False),
     # the full pipeline with the true depth as the refiner's and verifier's evidence (an upper bound)
     "bronchopt-oracle": dict(encoder="tuned", head="poseopt", refine=True, depth="oracle",
-                             refiner=RefinerConfig.search(contrast_fit=0.0)),
+                             refiner=RefinerConfig.search(contrast_fit=0.0, keep_starts=2)),
 }
 """The shipped pipeline methods: name -> `shipped_pipeline` arguments."""
 
