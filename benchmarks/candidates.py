@@ -16,8 +16,8 @@ verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_REL
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the head's own); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
-fields that replace `diffrend-best`'s and `bronchopt`'s (`RefinerConfig.search()`'s, e.g.
-`{"contrast_fit": 0.15}`); `BRONCHOPT_PIPELINE`: JSON
+fields that replace `diffrend-best`'s (`RefinerConfig.search()`'s) and `bronchopt`'s
+(`pipeline.pipeline_refiner()`'s), e.g. `{"contrast_fit": 0.15}`; `BRONCHOPT_PIPELINE`: JSON
 `PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`). Everything else is the shipped
 `diffrend-best` / `bronchopt` / `track-refiner`.
 """
@@ -33,7 +33,6 @@ from bronchopt.models.checkpoint import WEIGHTS_DIR
 from bronchopt.models.depth_net import load_depth_estimator
 from bronchopt.register import pipeline
 from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
-from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import VerifierConfig
 
 
@@ -81,7 +80,7 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
     if os.environ.get("BRONCHOPT_REFINER"):
-        changes["refiner"] = RefinerConfig.search(**_refiner_overrides())
+        changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
                                      verifier=_verifier(), pose_steps=None if steps is None else int(steps))
 

@@ -36,7 +36,8 @@ an official checkpoint on disk, load it (`models.encoder.load_dinov3`), save it 
 Each pose head is trained for its own encoder; the shipped weights are in `bronchopt/weights/`
 (`bronchopt train all`). Defaults, chosen on held-out "deep" procedural phantoms
 (`benchmarks/bench_verify.py` (loop)): one round (k = 1), the `diffrend-best` refiner with the
-anatomy-aware hypotheses in the first round. Before the verifier gated each round, more rounds made
+anatomy-aware hypotheses in the first round; since session 12 it also starts from `T_init`
+(`other_start`) and carries two starts past its first level (`pipeline_refiner`). Before the verifier gated each round, more rounds made
 the translation worse (k = 1, 2, 3: 2.28, 4.36, 6.47 mm); with it they cannot walk away but no longer
 pay either (0.57, 0.61, 0.61 mm). The paper's loop (k = i = j = 3) is `PipelineConfig.paper()`.
 
@@ -70,7 +71,15 @@ from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import Evidence, VerifierConfig
 
-__all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "shipped_pipeline", "variant"]
+__all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "pipeline_refiner", "shipped_pipeline", "variant"]
+
+
+def pipeline_refiner(**overrides) -> RefinerConfig:
+    """The pipeline's refiner: `RefinerConfig.search()`, the refiner of `diffrend-best`, carrying two
+    starts past its first level (`keep_starts` 2), with `overrides`. With the head's step and `T_init`
+    both starting, that lowered the mean error on 3,360 phantom pairs from 0.514 to 0.511 mm at 0.0992
+    → 0.0994 rad (BENCHMARKS.md "Session 12", round 4; a small gain)."""
+    return RefinerConfig.search(**{"keep_starts": 2, **overrides})
 
 
 @dataclass(frozen=True)
@@ -83,11 +92,7 @@ class PipelineConfig:
             refiner's own schedule repeats within one call.
         pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
-        refiner: the refiner's settings (j = its steps); default `RefinerConfig.search()`, the
-            refiner of `diffrend-best`, carrying two starts past its first level (`keep_starts` 2):
-            with the head's step and `T_init` both starting, that lowered the mean error on 3,360
-            phantom pairs from 0.514 to 0.511 mm at 0.0992 → 0.0994 rad (BENCHMARKS.md "Session 12",
-            round 4; a small gain).
+        refiner: the refiner's settings (j = its steps); default `pipeline_refiner()`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings.
@@ -111,7 +116,7 @@ class PipelineConfig:
     rounds: int = 1
     pose_steps: int | None = None
     refine: bool = True
-    refiner: RefinerConfig = field(default_factory=lambda: RefinerConfig.search(keep_starts=2))
+    refiner: RefinerConfig = field(default_factory=pipeline_refiner)
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
@@ -303,7 +308,7 @@ VARIANTS: dict[str, dict] = {
     "bronchopt-untuned-mlp": dict(encoder="untuned", head="mlp", refine=False),
     # the full pipeline with the true depth as the refiner's and verifier's evidence (an upper bound)
     "bronchopt-oracle": dict(encoder="tuned", head="poseopt", refine=True, depth="oracle",
-                             refiner=RefinerConfig.search(contrast_fit=0.0, keep_starts=2)),
+                             refiner=pipeline_refiner(contrast_fit=0.0)),
 }
 """The shipped pipeline methods: name -> `shipped_pipeline` arguments."""
 
