@@ -1,7 +1,7 @@
 """The phantom selection sets of sessions 5-11: four groups of the deep phantoms 206 and 207.
 
     .venv/bin/python benchmarks/build_selection_sets.py --out out/ct [--groups ph ct ctn rlg] \
-        [--seeds 0 1 ...] [--workers 2]
+        [--seeds 0 1 ...] [--workers 2] [--look randomized]
 
 Every group is deep206 + deep207, `make-dataset --mode benchmark --seed S --pairs 60 --balanced` (120
 pairs) into `OUT/<group>_default` (S = 0) and `OUT/<group>_default_sS`; no network trains on these
@@ -14,6 +14,11 @@ min_diameter_mm=1.0, trachea_diameter_mm=(13, 16), wall_irregularity=0.08`.
 - `ctn`: the same with segmentation noise 0.2, seeded by the phantom's seed (session 7), `OUT/deep20Xctn`;
 - `rlg`: ringed large airways (session 10): `generations=3`, `cartilage_ring_mm=1.0` and
   `large_airway_ovality=0.08`, resampled as `ctn`, `OUT/deep20Xrlg`.
+
+`--look randomized` renders the same cases and poses with a look per frame drawn from the randomised
+training family (`make-dataset --appearance randomized`) into `OUT/<group>_rand` and `OUT/<group>_rand_sS`
+(session 13: a look the depth network may train on, to choose with; the held-out looks of
+`benchmarks/looks.py` never choose).
 
 Sessions 5-11 selected on `ph`, `ct`, `ctn` seeds 0-7 and `rlg` seeds 0-3 (28 sets, 3,360 pairs).
 """
@@ -58,14 +63,16 @@ def main() -> None:
     ap.add_argument("--groups", nargs="+", choices=sorted(GROUPS), default=["rlg"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--look", choices=("default", "randomized"), default="default")
     args = ap.parse_args()
     for group in args.groups:
         cases = [build_case(args.out, group, s) for s in SPACINGS]
         for seed in args.seeds:
-            out = args.out / (f"{group}_default" if seed == 0 else f"{group}_default_s{seed}")
+            tag = "default" if args.look == "default" else "rand"
+            out = args.out / (f"{group}_{tag}" if seed == 0 else f"{group}_{tag}_s{seed}")
             if not (out / "dataset.json").is_file():
                 make_dataset(cases, out, mode="benchmark", seed=seed, pairs_per_case=60, balanced=True,
-                             workers=args.workers, progress=False)
+                             workers=args.workers, progress=False, look=args.look)
             print(f"{out}: done", flush=True)
 
 
