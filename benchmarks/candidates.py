@@ -75,14 +75,17 @@ def diffrend_best() -> DiffRendMethod:
 
 
 def bronchopt() -> pipeline.BronchOptPipeline:
-    """`bronchopt` with the environment's encoder / pose-head folder and gate (see the module docstring)."""
+    """`bronchopt` with the environment's encoder / pose-head folder, depth network and gate (see the
+    module docstring). Before session 13 it ignored the depth variables."""
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
     if os.environ.get("BRONCHOPT_REFINER"):
         changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
+    depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE"))
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
-                                     verifier=_verifier(), pose_steps=None if steps is None else int(steps))
+                                     estimator=_estimator() if depth_env else None, verifier=_verifier(),
+                                     pose_steps=None if steps is None else int(steps))
 
 
 def track_refiner() -> DiffRendMethod:

@@ -283,9 +283,11 @@ _HEADS = {("tuned", "poseopt"): "pose_net.pt", ("tuned", "mlp"): "pose_mlp.pt",
 
 
 def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Literal["poseopt", "mlp"] = "poseopt",
-                     refine: bool = True, weights: str | Path = WEIGHTS_DIR, **config) -> BronchOptPipeline:
+                     refine: bool = True, weights: str | Path = WEIGHTS_DIR, estimator: DepthEstimator | None = None,
+                     **config) -> BronchOptPipeline:
     """A pipeline from the weights in `weights` (default: the package's): the encoder `encoder.pt`
-    (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it."""
+    (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it. `estimator`: the depth
+    estimator (default: the shipped one, loaded on first use)."""
     from bronchopt.models.encoder import load_encoder
     from bronchopt.models.pose_head import load_pose_head
 
@@ -293,7 +295,8 @@ def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Liter
     files = [weights / _ENCODERS[encoder], weights / _HEADS[(encoder, head)]]
     enc = load_encoder(files[0])
     net, size = load_pose_head(files[1])
-    return BronchOptPipeline(enc, net, size, PipelineConfig(refine=refine, **config), weights=[str(f) for f in files])
+    return BronchOptPipeline(enc, net, size, PipelineConfig(refine=refine, **config), estimator=estimator,
+                             weights=[str(f) for f in files])
 
 
 VARIANTS: dict[str, dict] = {

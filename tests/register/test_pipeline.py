@@ -219,3 +219,25 @@ def test_other_start_joins_the_refiners_starts(bench, anchor):
 def test_anchor_is_checked():
     with pytest.raises(ValueError, match="anchor"):
         PipelineConfig(anchor="tracker")
+
+
+def test_shipped_pipeline_takes_a_depth_estimator(bench, monkeypatch):
+    """`shipped_pipeline(estimator=...)` registers with that estimator instead of the packaged one (how
+    `benchmarks/candidates.py` judges a depth network with `bronchopt`)."""
+    import bronchopt.models.encoder as encoder_mod
+    import bronchopt.models.pose_head as head_mod
+    from bronchopt.register.pipeline import shipped_pipeline
+
+    enc, head = _random("poseopt")
+    monkeypatch.setattr(encoder_mod, "load_encoder", lambda path: enc)
+    monkeypatch.setattr(head_mod, "load_pose_head", lambda path: (head, 32))
+    calls = []
+
+    def estimator(rgb):
+        calls.append(tuple(rgb.shape))
+        return shading_depth(rgb)
+
+    pipe = shipped_pipeline(refiner=FAST_REFINER, hypotheses=None, estimator=estimator)
+    frame, case, pair = next(_frames(bench))
+    check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt")
+    assert calls and calls[0][:2] == (1, 3)
