@@ -11,7 +11,8 @@
 test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`);
 `BRONCHOPT_DEPTH_ENSEMBLE`: instead, a `DepthEnsemble` written `PATH:K,K+PATH:K,K` (each network with
 its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shipped `depth_net.pt`, which is session 10's ctr since then and was ct3,
-`benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_MAX_SCORE`: the
+`benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_DEPTH_FALLBACK`: instead, `PATH:TAU`, a `DepthFallback` from the shipped estimator to
+the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
@@ -39,6 +40,8 @@ from bronchopt.register.verify import VerifierConfig
 def _verifier() -> VerifierConfig:
     gate, relative = os.environ.get("BRONCHOPT_MAX_SCORE"), os.environ.get("BRONCHOPT_RELATIVE_GATE")
     changes = {} if gate is None else {"max_score": float(gate)}
+    if os.environ.get("BRONCHOPT_FOV"):
+        changes["fov"] = os.environ["BRONCHOPT_FOV"]
     if relative is not None:
         changes["relative_gate"] = float(relative)
     return VerifierConfig(**changes)
@@ -48,13 +51,24 @@ def ensemble_from_spec(spec: str):
     """A `DepthEnsemble` from `PATH:K,K+PATH:K,K` (an empty PATH: the shipped network)."""
     from bronchopt.models.depth_net import depth_ensemble
 
+    return depth_ensemble(_members(spec))
+
+
+def _members(spec: str) -> list[tuple[str | None, tuple[int, ...]]]:
+    """`PATH:K,K+PATH:K,K` -> [(path or None, elements)] (an empty PATH: the shipped network)."""
     parts = [part.rpartition(":") for part in spec.split("+")]
-    return depth_ensemble([(path or None, tuple(int(k) for k in ks.split(","))) for path, _, ks in parts])
+    return [(path or None, tuple(int(k) for k in ks.split(","))) for path, _, ks in parts]
 
 
 def _estimator():
     """The environment's depth network and test-time augmentation (see the module docstring)."""
-    ensemble = os.environ.get("BRONCHOPT_DEPTH_ENSEMBLE")
+    from bronchopt.models.depth_net import DepthFallback
+
+    ensemble, fallback = os.environ.get("BRONCHOPT_DEPTH_ENSEMBLE"), os.environ.get("BRONCHOPT_DEPTH_FALLBACK")
+    if fallback:
+        path, _, tau = fallback.rpartition(":")
+        primary = load_depth_estimator(None)
+        return DepthFallback(primary, load_depth_estimator(path), float(tau))
     if ensemble:
         return ensemble_from_spec(ensemble)
     tta = os.environ.get("BRONCHOPT_DEPTH_TTA")
@@ -82,7 +96,8 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
     if os.environ.get("BRONCHOPT_REFINER"):
         changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
-    depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE"))
+    depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE",
+                                                "BRONCHOPT_DEPTH_FALLBACK"))
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
                                      estimator=_estimator() if depth_env else None, verifier=_verifier(),
                                      pose_steps=None if steps is None else int(steps))

@@ -59,6 +59,8 @@ __all__ = [
     "DepthNetEstimator",
     "DepthEnsemble",
     "depth_ensemble",
+    "DepthFallback",
+    "disagreement",
     "load_depth_estimator",
     "save_depth_net",
     "parameter_count",
@@ -227,12 +229,17 @@ class DepthNetEstimator:
         """(B, 3, H, W) in [0, 1] -> (B, h, w) log-depth (any additive constant) at the network's size,
         on its device: the mean over `elements` of the predictions for the transformed images, each
         turned back."""
+        return self.element_log_depths(rgb).mean(0)
+
+    @torch.no_grad()
+    def element_log_depths(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (E, B, h, w): the log-depth predicted for each of the E `elements`
+        (one batch of every transformed image), turned back, at the network's size, on its device."""
         _check_rgb(rgb)
         x = resize_rgb(rgb.to(self.device, torch.float32), self.net.config.size)
-        # one batch of every transformed image; each prediction turned back, then their mean
         ks, B = self.elements, x.shape[0]
         zk = self.net(torch.cat([dihedral(x, k) for k in ks])).log_depth
-        return torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)]).mean(0)
+        return torch.stack([dihedral_inverse(zk[i * B:(i + 1) * B], k) for i, k in enumerate(ks)])
 
 
 class DepthEnsemble:
@@ -262,6 +269,55 @@ class DepthEnsemble:
         """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
         n = sum(len(m.elements) for m in self.members)
         return _relative_depth(sum(len(m.elements) * m.log_depth(rgb).to(self.device) for m in self.members) / n, rgb)
+
+
+def disagreement(z: torch.Tensor) -> torch.Tensor:
+    """(E, B, h, w) log-depths of E test-time elements (E >= 2) -> (B,): the mean over pixels of their
+    variance across the elements, each with its image mean removed. A frame unlike a network's training
+    views tends to give turns that disagree (BENCHMARKS.md "Session 13")."""
+    if z.ndim != 4 or z.shape[0] < 2:
+        raise ValueError(f"disagreement needs (E >= 2, B, h, w) log-depths, got shape {tuple(z.shape)}")
+    z = z - z.mean(dim=(-2, -1), keepdim=True)
+    return z.var(0).mean(dim=(-2, -1))
+
+
+class DepthFallback:
+    """A `DepthEstimator` that keeps `primary`'s estimate of an image unless the primary's test-time
+    elements disagree on it by more than `max_disagreement` (`disagreement`); such an image is estimated
+    by `fallback` instead. With a primary trained on our shading and a fallback trained on many looks,
+    a frame like the primary's training views costs what the primary costs and gets its estimate
+    exactly; only a frame it cannot read pays for the second network.
+
+    Args:
+        primary: a `DepthNetEstimator` with two or more elements.
+        fallback: any estimator.
+        max_disagreement: the largest disagreement at which the primary is kept (>= 0).
+    """
+
+    def __init__(self, primary: DepthNetEstimator, fallback, max_disagreement: float) -> None:
+        if len(primary.elements) < 2:
+            raise ValueError("a DepthFallback's primary needs at least two test-time elements")
+        if not max_disagreement >= 0:
+            raise ValueError(f"max_disagreement must be >= 0, got {max_disagreement!r}")
+        self.primary, self.fallback, self.max_disagreement = primary, fallback, float(max_disagreement)
+
+    @property
+    def tta(self) -> int:
+        return self.primary.tta
+
+    @property
+    def device(self) -> torch.device:
+        return self.primary.device
+
+    @torch.no_grad()
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
+        """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
+        z = self.primary.element_log_depths(rgb)
+        depth = _relative_depth(z.mean(0), rgb)
+        away = (disagreement(z) > self.max_disagreement).to(rgb.device)
+        if away.any():
+            depth[away] = self.fallback(rgb[away]).to(depth.dtype)
+        return depth
 
 
 def _check_rgb(rgb: torch.Tensor) -> None:

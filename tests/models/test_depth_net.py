@@ -144,3 +144,41 @@ def test_an_ensemble_weighs_its_members_by_their_elements():
         DepthNetEstimator(a, elements=(8,))
     with pytest.raises(ValueError):
         DepthEnsemble([])
+
+
+
+def test_disagreement_is_the_variance_across_elements_after_each_images_mean():
+    from bronchopt.models.depth_net import disagreement
+
+    torch.manual_seed(0)
+    pattern = torch.randn(2, 8, 8)
+    same = torch.stack([pattern, pattern + 3.0])  # a shift per element is the unknown scale: no disagreement
+    assert torch.allclose(disagreement(same), torch.zeros(2), atol=1e-6)
+    apart = torch.stack([pattern, -pattern])
+    expect = (pattern - pattern.mean(dim=(-2, -1), keepdim=True)).pow(2).mean(dim=(-2, -1)) * 2
+    assert torch.allclose(disagreement(apart), expect, atol=1e-5)
+    with pytest.raises(ValueError):
+        disagreement(pattern[None])
+
+
+def test_a_fallback_replaces_only_the_images_its_primary_disagrees_on():
+    from bronchopt.models.depth_net import DepthFallback, disagreement
+
+    torch.manual_seed(0)
+    net, other = DepthNet(SMALL).eval(), DepthNet(SMALL).eval()
+    rgb = torch.rand(3, 3, 32, 32)
+    primary, fallback = DepthNetEstimator(net, tta=4), DepthNetEstimator(other, tta=4)
+    u = disagreement(primary.element_log_depths(rgb))
+    tau = float(u.sort().values[1])  # images with the two lowest disagreements stay with the primary
+    d = DepthFallback(primary, fallback, tau)(rgb)
+    kept, away = u <= tau, u > tau
+    assert kept.sum() == 2 and away.sum() == 1
+    assert torch.allclose(d[kept], primary(rgb)[kept], atol=1e-6)
+    assert torch.allclose(d[away], fallback(rgb[away]), atol=1e-6)
+    # at or above every disagreement it is the primary exactly
+    assert torch.equal(DepthFallback(primary, fallback, float(u.max()))(rgb), primary(rgb))
+    assert DepthFallback(primary, fallback, 1.0).tta == 4
+    with pytest.raises(ValueError):
+        DepthFallback(DepthNetEstimator(net), fallback, 1.0)  # one element cannot disagree
+    with pytest.raises(ValueError):
+        DepthFallback(primary, fallback, -1.0)
