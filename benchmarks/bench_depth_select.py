@@ -15,7 +15,7 @@ disagree. Reported per dataset (mean SI against the true depth, DESIGN §6):
 - `oracle`: per frame, the network with the lower SI (the bound of any picker);
 - how often each picker takes the first network;
 - with `--calibrate`: `fallback`, the first network unless its four-turn disagreement exceeds TAU, the
-  largest it has on any view of the calibration datasets (default-look validation views of training
+  largest it has on a frame of the calibration datasets (default-look validation frames of training
   phantoms), the second network there (`models.depth_net.DepthFallback`); and how often it falls back.
 Phantom datasets only: this chooses nothing by itself, it says whether a picker is worth a rule.
 """
@@ -67,10 +67,12 @@ def views(root: Path, frames_only: bool = True):
 
 
 def calibrate(net, roots: list[Path]) -> float:
-    """The largest four-turn disagreement of `net` over every view of `roots`."""
+    """The largest four-turn disagreement of `net` over the frames of `roots` (the views at the true
+    poses; a train-mode dataset's initial-pose views can stand against or through the wall, which no
+    bronchoscope shows, and their disagreement has a long tail: up to 0.43 on p107ctn)."""
     with torch.no_grad():
         return max(float(disagreement(turn_log_depths(net, rgb)[:, None])[0]) for root in roots
-                   for rgb, _ in views(root, frames_only=False))
+                   for rgb, _ in views(root))
 
 
 def rows_of(nets: dict, root: Path, tau: float | None) -> dict[str, list[float]]:
@@ -110,7 +112,7 @@ def main() -> None:
     a, b = list(nets)
     tau = calibrate(nets[a], [Path(s.split("=", 1)[1]) for s in args.calibrate]) if args.calibrate else None
     lines = machine_lines() + ["", "mean SI per dataset (frames); u = mean turn disagreement",
-                               f"TAU (largest {a} disagreement over every view of {' '.join(args.calibrate)}): "
+                               f"TAU (largest {a} disagreement over the frames of {' '.join(args.calibrate)}): "
                                + ("-" if tau is None else f"{tau:.5f}"), "",
                                f"| data | n | {a} 4 | {b} 4 | {a} 2 | {b} 2 | pick4 (takes {a}) | "
                                f"pick2 (takes {a}) | oracle | u4 {a} / {b} | fallback (falls back) |", "|---" * 11 + "|"]
