@@ -28,7 +28,7 @@ from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import LEVELS
 from bronchopt.eval.metrics import depth_similarity, scale_invariant_log
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import load_depth_estimator
+from bronchopt.models.depth_net import DepthFallback, load_depth_estimator
 from bronchopt.render.sensor import fov_mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -64,9 +64,19 @@ def scores(est, root: Path, fov: float | None) -> dict[str, list[float]]:
     return out
 
 
+def estimator_of(spec: str):
+    """A depth network file (four turns, the shipped TTA), or `fallback:PRIMARY:FALLBACK:TAU`
+    (`models.depth_net.DepthFallback` of two such networks; session 13)."""
+    if spec.startswith("fallback:"):
+        _, primary, fallback, tau = spec.split(":")
+        return DepthFallback(load_depth_estimator(primary), load_depth_estimator(fallback), float(tau))
+    return load_depth_estimator(spec)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--nets", nargs="+", required=True, metavar="NAME=FILE")
+    ap.add_argument("--nets", nargs="+", required=True, metavar="NAME=FILE",
+                    help="FILE: a depth_net.pt, or fallback:PRIMARY.pt:FALLBACK.pt:TAU")
     ap.add_argument("--data", nargs="+", required=True, metavar="LABEL=FOLDER")
     ap.add_argument("--fov", nargs="*", default=["fiberscope=0.78"], metavar="LABEL_PART=RADIUS")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "weights_depth.txt")
@@ -77,7 +87,7 @@ def main() -> None:
     fovs = {k: float(v) for k, v in (s.split("=", 1) for s in args.fov)}
     res: dict[str, dict[str, dict]] = {}
     for name, path in nets.items():
-        est = load_depth_estimator(path)
+        est = estimator_of(path)
         res[name] = {}
         for label, folder in data.items():
             fov = next((r for part, r in fovs.items() if part in label), None)
