@@ -15,6 +15,8 @@ phantom frames only (`bronchopt train depth`), averaged over the four quarter tu
 copies with a noisy boundary and on ringed, oval large airways, as real segmentations show them
 (BENCHMARKS.md "Session 10: phantom tracheas with cartilage rings"). `DepthEnsemble` averages several
 networks over their own turns, for candidates (`depth_ensemble`); sessions 9 and 10 shipped one.
+`DepthFallback` keeps one network's estimate unless its turns disagree (`disagreement`) and uses a
+second network there; a candidate since session 13, not shipped.
 Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in
 (bilinear, antialiased; a non-square frame is stretched) and the log-depth resized back. The network
 predicts log-depth up to a shift; the estimator removes each image's mean log-depth and returns `exp`,
