@@ -61,6 +61,7 @@ __all__ = [
     "msssim_render_loss",
     "huber",
     "contrast_fit",
+    "logdepth_residual_loss",
     "logdepth_residual",
     "logdepth_render_loss",
 ]
@@ -274,7 +275,13 @@ def logdepth_render_loss(
     of the constant `huber(miss, delta)` on pixels where only one map has a surface, so that a pose
     cannot lower its loss by looking away from the surface. An empty union gives `huber(miss)`.
     """
-    r, common, union = logdepth_residual(depth, valid, target, target_valid, contrast)
+    return logdepth_residual_loss(*logdepth_residual(depth, valid, target, target_valid, contrast), delta, miss)
+
+
+def logdepth_residual_loss(r: torch.Tensor, common: torch.Tensor, union: torch.Tensor, delta: float = 0.2,
+                           miss: float = 1.0) -> torch.Tensor:
+    """`logdepth_render_loss` `(B,)` from its residual: `(r, common, union)` of `logdepth_residual`
+    (each (B, H, W)), for a caller that needs the residual too (the refiner's Gauss-Newton model)."""
     miss_cost = float(huber(torch.tensor(miss), delta))
     per_pixel = torch.where(common, huber(r, delta), torch.full_like(r, miss_cost))
     n_union = union.to(r.dtype).sum((-2, -1))

@@ -107,10 +107,12 @@ class PipelineConfig:
             0.534 to 0.514 mm and 0.1024 to 0.0992 rad, and the share made worse from 2.0 to 1.5 %;
             anchored at `current` instead, translation rose to 0.547 mm (BENCHMARKS.md "Session 12").
             The paper's loop (`paper()`) keeps it off.
-        overlap: run the frame's depth estimate and the first round's hypothesis scoring on a second
-            thread, beside the encoder and the first round's pose head (they do not depend on each
-            other): the same numbers, lower latency where a second core is free (a live system, one
-            frame at a time). Off by default, as `evaluate --workers N` already uses the cores.
+        overlap: use a second core for one frame: run the frame's depth estimate and the first
+            round's hypothesis scoring on a second thread, beside the encoder and the first round's
+            pose head (they do not depend on each other), and split the refiner's and the verifier's
+            Embree casts over both threads once they are done (`Raycaster.threaded`): the same numbers,
+            lower latency where a second core is free (a live system, one frame at a time). Off by
+            default, as `evaluate --workers N` already uses the cores.
     """
 
     rounds: int = 1
@@ -189,6 +191,7 @@ class BronchOptPipeline:
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
         head = cfg.pose_steps != 0  # pose_steps=0: the refiner and the verifier alone
+        casts = 2 if cfg.overlap else 1  # threads the refiner's and verifier's casts split over
 
         def frame_evidence() -> tuple[Evidence, tuple[np.ndarray | None, float] | None, dict[str, float]]:
             """The depth evidence and (with the refiner) the first round's hypotheses `(kept, scale)`:
@@ -247,7 +250,7 @@ class BronchOptPipeline:
             candidates, known = [T, *steps], [s_T] + [np.nan] * len(steps)
             trajectory += steps
             if cfg.refine:
-                with timer("refine_s"):
+                with timer("refine_s"), parts.raycaster.threaded(casts):
                     # the refiner's anchor: candidates[at] (the head's last step, or the current pose)
                     at = 0 if cfg.anchor == "current" or not steps else len(steps)
                     other = len(steps) - at  # the other of (current pose, head's last step)
@@ -262,11 +265,11 @@ class BronchOptPipeline:
                 candidates += list(C)
                 known += list(kn)
                 trajectory += list(result.trajectory[1:])
-            with timer("verify_s"):
+            with timer("verify_s"), parts.raycaster.threaded(casts):
                 d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known), scale=scale)
             T, s_T = d.pose, d.scores[d.index]
             s_init = d.scores[0] if k == 0 else s_init
-        with timer("verify_s"):
+        with timer("verify_s"), parts.raycaster.threaded(casts):
             decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]),
                                              scale=scale)
         if not np.array_equal(trajectory[-1], decision.pose):

@@ -52,7 +52,7 @@ from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
 from bronchopt.images import sample_depth
-from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, msssim_render_loss
+from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, logdepth_residual_loss, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
 from bronchopt.render.diff import DepthRenderer
 
@@ -336,7 +336,11 @@ class Objective:
         tri = self._cast(T)
         with torch.no_grad():
             dr = self.scene.renderer.reintersect(T.to(torch.float32), level.camera, tri, with_jacobian=with_model)
-            render = self._render_cost(dr.depth, self._in_view(dr.valid)).to(torch.float64)
+            valid = self._in_view(dr.valid)
+            # the model needs the loss's own residual: computed once (lm needs render_loss="logdepth")
+            residual = (logdepth_residual(dr.depth, valid, level.target, level.target_valid, cfg.contrast_fit)
+                        if with_model else None)
+            render = self._render_cost(dr.depth, valid, residual).to(torch.float64)
             if with_model:
                 s, grad_s = self._sdf_gradient(T)
             else:
@@ -346,7 +350,7 @@ class Objective:
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
                 return _Eval(cost)
-            grad, hess = self._render_model(dr, self._in_view(dr.valid))
+            grad, hess = self._render_model(dr, residual)
             self.add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so
             # d s / d v = R^T grad s; Gauss-Newton curvature max(f'', 0) a a^T.
@@ -423,8 +427,11 @@ class Objective:
         self.clock.seconds += time.perf_counter() - t0
         return torch.from_numpy(tri.reshape(B, H, W))
 
-    def _render_cost(self, depth, valid) -> torch.Tensor:
+    def _render_cost(self, depth, valid, residual=None) -> torch.Tensor:
+        """(B,) render loss; `residual`: its `logdepth_residual`, when the caller has it already."""
         cfg, level = self.config, self.level
+        if residual is not None:
+            return logdepth_residual_loss(*residual, delta=cfg.huber_delta, miss=cfg.miss_residual)
         if cfg.render_loss == "msssim":
             return msssim_render_loss(depth, valid, level.target, level.target_valid, sigma=cfg.msssim_sigma)
         return logdepth_render_loss(depth, valid, level.target, level.target_valid,
@@ -446,12 +453,14 @@ class Objective:
         """Rendered hits `(B, h, w)` restricted to the level's field of view (if it has one)."""
         return valid if self.level.mask is None else valid & self.level.mask
 
-    def _render_model(self, dr, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _render_model(self, dr, residual: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient `(B, 6)` and Gauss-Newton matrix `(B, 6, 6)` of lambda_r * the log-depth loss: IRLS
-        with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C."""
-        cfg, level = self.config, self.level
+        with Huber weights on `r = x - x_e`, whose Jacobian is `J / d` minus its mean over C.
+        `residual`: `(r, common, union)` of `logdepth_residual` at the rendered depth `dr`."""
+        cfg = self.config
         B = dr.depth.shape[0]
-        r, common, union = logdepth_residual(dr.depth, valid, level.target, level.target_valid, cfg.contrast_fit)
+        r, common, union = residual
         cm = common.to(r.dtype)
         J = dr.jacobian / torch.where(common, dr.depth, torch.ones_like(dr.depth))[..., None]
         J = (J - (_masked_mean_vec(J, cm))[:, None, None]) * cm[..., None]

@@ -7,15 +7,20 @@ directly (DESIGN §3). Nothing here is differentiable; `render.diff` re-intersec
 torch for gradients w.r.t. the pose.
 
 We call `EmbreeScene.run(origins, dirs, output=1)` ourselves rather than trimesh's ray wrapper, which
-is about 3x slower for distances (DESIGN §8). `embreex` casts single rays in a loop and holds the GIL,
-so throughput comes from a process pool, one scene per worker (a `Raycaster` pickles by its mesh and
-rebuilds the scene on load).
+is about 3x slower for distances (DESIGN §8). `embreex` casts single rays in a loop, but releases the
+GIL while it does, so a cast can also be split over threads (`Raycaster.threaded`: the same hits, each
+ray cast alone, ~1.7x faster on two free cores). Throughput over many frames comes from a process pool,
+one scene per worker (a `Raycaster` pickles by its mesh and rebuilds the scene on load).
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -27,6 +32,11 @@ from bronchopt.geometry.camera import Camera
 
 # Embree reports a miss as tfar left at its initial value (1e37) and primID = -1.
 _MISS = -1
+# A threaded cast splits only casts of at least this many rays per thread: below it, handing the
+# pieces to the threads costs about what it saves.
+_MIN_RAYS_PER_THREAD = 1024
+_POOL_LOCK = threading.Lock()
+_POOL: ThreadPoolExecutor | None = None
 
 
 @dataclass(frozen=True)
@@ -120,6 +130,8 @@ class Raycaster:
         self._normals_pad = np.concatenate([normals, np.zeros((1, 3))]).astype(np.float32)
         self._faces_pad = np.concatenate([self.faces, np.zeros((1, 3), dtype=np.int64)])
         self._vertex_normals: np.ndarray | None = None
+        self.threads = 1
+        """threads one cast is split over (`threaded`); 1: the calling thread alone."""
         self._build_scene()
 
     @classmethod
@@ -149,6 +161,20 @@ class Raycaster:
     def num_faces(self) -> int:
         return len(self.faces)
 
+    @contextlib.contextmanager
+    def threaded(self, threads: int) -> Iterator["Raycaster"]:
+        """Within the block, every cast of this raycaster is split over `threads` threads (where it
+        has at least `_MIN_RAYS_PER_THREAD` rays per thread). Each ray is still cast alone, so the hits
+        are the same to the bit; it pays only where that many cores are free, e.g. one frame at a time
+        on a live system (`PipelineConfig.overlap`), not inside a process pool that already fills them."""
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        before, self.threads = self.threads, int(threads)
+        try:
+            yield self
+        finally:
+            self.threads = before
+
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cast arbitrary rays.
 
@@ -166,7 +192,7 @@ class Raycaster:
         """`intersect` plus the hits' barycentric weights (N, 3) float32 (0 on misses)."""
         origins = np.ascontiguousarray(origins, dtype=np.float32)
         directions = np.ascontiguousarray(directions, dtype=np.float32)
-        out = self._scene.run(origins, directions, output=1)
+        out = self._scene_run(origins, directions)
         tri_id = out["primID"].astype(np.int64)
         miss = tri_id == _MISS
         t = out["tfar"]
@@ -175,6 +201,19 @@ class Raycaster:
         bary = np.stack([1.0 - u - v, u, v], axis=1)
         bary[miss] = 0.0
         return t, tri_id, bary
+
+    def _scene_run(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+        """Embree's first hits of rays `(N, 3)` float32, in `self.threads` contiguous pieces at once."""
+        n = len(origins)
+        pieces = min(self.threads, n // _MIN_RAYS_PER_THREAD)
+        if pieces <= 1:
+            return self._scene.run(origins, directions, output=1)
+        b = np.linspace(0, n, pieces + 1).astype(int)
+        # the calling thread casts the first piece itself, the pool's threads the others
+        rest = [_cast_pool(pieces - 1).submit(self._scene.run, origins[b[i]:b[i + 1]], directions[b[i]:b[i + 1]],
+                                              output=1) for i in range(1, pieces)]
+        outs = [self._scene.run(origins[:b[1]], directions[:b[1]], output=1)] + [f.result() for f in rest]
+        return {key: np.concatenate([o[key] for o in outs]) for key in outs[0]}
 
     @property
     def vertex_normals(self) -> np.ndarray:
@@ -215,6 +254,18 @@ class Raycaster:
             bary=torch.from_numpy(bary.reshape(B, H, W, 3)),
             vertex_ids=torch.from_numpy(np.take(self._faces_pad, tri_id, axis=0).reshape(B, H, W, 3)),
         )
+
+
+def _cast_pool(threads: int) -> ThreadPoolExecutor:
+    """The process's thread pool for split casts' other pieces, grown to at least `threads` threads
+    (made on first use)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < threads:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)
+            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="bronchopt-cast")
+        return _POOL
 
 
 def _as_batch_numpy(T: torch.Tensor | np.ndarray) -> np.ndarray:

@@ -115,6 +115,32 @@ def test_batch_equals_individual_casts(raycaster):
     assert not torch.equal(batch.depth[0], batch.depth[1])
 
 
+def test_a_cast_split_over_threads_gives_the_same_hits_to_the_bit(raycaster):
+    poses = torch.stack([axis_pose(), right_perturb(axis_pose(z=10.0), torch.tensor([0.5, -0.3, 0.0, 0.1, -0.2, 0.4],
+                                                                                       dtype=F64))])
+    camera = DEFAULT_CAMERA.resized(96, 96)  # 2 x 9,216 rays: enough to split over 2 and 3 threads
+    alone = raycaster.cast(poses, camera)
+    rng = np.random.default_rng(0)
+    origins = rng.uniform(-4, 4, (5000, 3)).astype(np.float32)
+    dirs = rng.normal(size=(5000, 3)).astype(np.float32)
+    t_alone, id_alone = raycaster.intersect(origins, dirs)
+    assert (id_alone >= 0).mean() > 0.5 and (id_alone < 0).any()  # hits and misses
+    for threads in (2, 3):
+        with raycaster.threaded(threads) as rc:
+            assert rc.threads == threads
+            split = raycaster.cast(poses, camera)
+            t, ids = raycaster.intersect(origins, dirs)
+        for name in ("depth", "tri_id", "normal_world", "bary", "vertex_ids"):
+            assert torch.equal(getattr(split, name), getattr(alone, name)), name
+        assert np.array_equal(t, t_alone) and np.array_equal(ids, id_alone)
+    assert raycaster.threads == 1
+    with pytest.raises(RuntimeError), raycaster.threaded(2):  # restored on the way out of an error too
+        raise RuntimeError("boom")
+    assert raycaster.threads == 1
+    with pytest.raises(ValueError, match="threads"), raycaster.threaded(0):
+        pass
+
+
 def test_moving_forward_along_the_optical_axis_shortens_the_depth_by_the_step(raycaster):
     T = axis_pose()
     delta = 7.25
