@@ -18,7 +18,8 @@
 (latency) Per-frame wall time and each stage's median of the registered methods, one torch thread
     (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
     estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`;
-    `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`);
+    `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`;
+    `+stepsN`: `PipelineConfig.pose_steps`);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -240,11 +241,14 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                 method.config = replace(method.config, anchor=extra)
             elif extra in ("other", "noother"):  # `PipelineConfig.other_start`
                 method.config = replace(method.config, other_start=extra == "other")
+            elif extra.startswith("steps"):  # `PipelineConfig.pose_steps`, e.g. +steps3
+                method.config = replace(method.config, pose_steps=int(extra[5:]))
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
             else:
-                raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, +keepN)")
+                raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
+                                 "+keepN, +stepsN)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

@@ -16,7 +16,8 @@ the network PATH (its own four turns) where the shipped one's turns disagree by 
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
-the pose head's steps per round (default: the head's own); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
+the pose head's steps per round (default: the shipped `pipeline.POSEOPT_STEPS`, 2 since session 14; the
+head's own 3 before); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
 fields that replace `diffrend-best`'s (`RefinerConfig.search()`'s) and `bronchopt`'s
 (`pipeline.pipeline_refiner()`'s), e.g. `{"contrast_fit": 0.15}`; `BRONCHOPT_PIPELINE`: JSON
 `PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`). Everything else is the shipped
@@ -98,9 +99,10 @@ def bronchopt() -> pipeline.BronchOptPipeline:
         changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
     depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE",
                                                 "BRONCHOPT_DEPTH_FALLBACK"))
+    if steps is not None:
+        changes["pose_steps"] = int(steps)
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
-                                     estimator=_estimator() if depth_env else None, verifier=_verifier(),
-                                     pose_steps=None if steps is None else int(steps))
+                                     estimator=_estimator() if depth_env else None, verifier=_verifier())
 
 
 def track_refiner() -> DiffRendMethod:

@@ -35,7 +35,8 @@ an official checkpoint on disk, load it (`models.encoder.load_dinov3`), save it 
 
 Each pose head is trained for its own encoder; the shipped weights are in `bronchopt/weights/`
 (`bronchopt train all`). Defaults, chosen on held-out "deep" procedural phantoms
-(`benchmarks/bench_verify.py` (loop)): one round (k = 1), the `diffrend-best` refiner with the
+(`benchmarks/bench_verify.py` (loop)): one round (k = 1), two PoseOpt steps (i = 2, `POSEOPT_STEPS`,
+since session 14), the `diffrend-best` refiner with the
 anatomy-aware hypotheses in the first round; since session 12 it also starts from `T_init`
 (`other_start`) and carries two starts past its first level (`pipeline_refiner`). Before the verifier gated each round, more rounds made
 the translation worse (k = 1, 2, 3: 2.28, 4.36, 6.47 mm); with it they cannot walk away but no longer
@@ -71,7 +72,15 @@ from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import Evidence, VerifierConfig
 
-__all__ = ["PipelineConfig", "BronchOptPipeline", "VARIANTS", "pipeline_refiner", "shipped_pipeline", "variant"]
+__all__ = ["PipelineConfig", "BronchOptPipeline", "POSEOPT_STEPS", "VARIANTS", "pipeline_refiner", "shipped_pipeline",
+           "variant"]
+
+POSEOPT_STEPS = 2
+"""The PoseOpt head's steps per round in the shipped pipeline (its training unroll is 3). Chosen on
+3,360 phantom pairs: 2 steps cost 0.004 mm and 0.0003 rad against 3 (0.515 / 0.0996 against 0.511 /
+0.0994, the same 1.7 % made worse) and save a third of the head's time; 1 step cost 0.034 mm
+(BENCHMARKS.md "Session 14"). Since session 12 the refiner also starts from `T_init` and keeps two
+chains, so the head's third step no longer pays for its time (session 3, before that, kept 3)."""
 
 
 def pipeline_refiner(**overrides) -> RefinerConfig:
@@ -90,7 +99,8 @@ class PipelineConfig:
         rounds: rounds k of (pose network -> refiner -> verifier); paper 3 (see the module docstring
             for the default). The only outer-round count of registration: `RefinerConfig.repeats` is the
             refiner's own schedule repeats within one call.
-        pose_steps: steps i of the pose head per round (None: the head's own `config.steps`).
+        pose_steps: steps i of the pose head per round (None: the head's own `config.steps`; the
+            shipped PoseOpt methods set `POSEOPT_STEPS`).
         refine: run the refiner after the pose head each round (the "D" of Table 3).
         refiner: the refiner's settings (j = its steps); default `pipeline_refiner()`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
@@ -290,7 +300,11 @@ def shipped_pipeline(encoder: Literal["tuned", "untuned"] = "tuned", head: Liter
                      **config) -> BronchOptPipeline:
     """A pipeline from the weights in `weights` (default: the package's): the encoder `encoder.pt`
     (fine-tuned) or `encoder_untuned.pt`, and the pose head trained on it. `estimator`: the depth
-    estimator (default: the shipped one, loaded on first use)."""
+    estimator (default: the shipped one, loaded on first use). `config`: `PipelineConfig` fields; a
+    PoseOpt head runs `POSEOPT_STEPS` steps per round unless `pose_steps` is given (the MLP head its own
+    single shot)."""
+    if head == "poseopt":
+        config.setdefault("pose_steps", POSEOPT_STEPS)
     from bronchopt.models.encoder import load_encoder
     from bronchopt.models.pose_head import load_pose_head
 

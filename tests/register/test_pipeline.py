@@ -241,3 +241,36 @@ def test_shipped_pipeline_takes_a_depth_estimator(bench, monkeypatch):
     frame, case, pair = next(_frames(bench))
     check_result(pipe.register(frame, case.anatomy(), pair.T_init, case.camera), "bronchopt")
     assert calls and calls[0][:2] == (1, 3)
+
+
+def test_shipped_poseopt_methods_take_two_head_steps_and_the_mlp_its_single_shot(bench, monkeypatch):
+    """`POSEOPT_STEPS` (2, chosen on phantoms in session 14) reaches every shipped PoseOpt method, a
+    caller's `pose_steps` still wins, and the MLP head keeps its own single shot."""
+    import bronchopt.models.encoder as encoder_mod
+    import bronchopt.models.pose_head as head_mod
+    from bronchopt.register.pipeline import POSEOPT_STEPS, VARIANTS, shipped_pipeline
+
+    enc, head = _random("poseopt")
+    assert POSEOPT_STEPS == 2 and head.config.steps != POSEOPT_STEPS  # not the training unroll
+    made = []  # the number of poses each call of the head returned
+    iterate = head.iterate_features
+
+    def spy(*args, **kwargs):
+        it = iterate(*args, **kwargs)
+        made.append(len(it.poses))
+        return it
+
+    monkeypatch.setattr(head, "iterate_features", spy)
+    monkeypatch.setattr(encoder_mod, "load_encoder", lambda path: enc)
+    monkeypatch.setattr(head_mod, "load_pose_head", lambda path: (head, 32))
+    frame, case, pair = next(_frames(bench))
+    for kwargs, steps in (({}, POSEOPT_STEPS), ({"pose_steps": 1}, 1)):
+        made.clear()
+        pipe = shipped_pipeline(refine=False, estimator=shading_depth, **kwargs)
+        res = pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
+        assert made == [steps] and len(res.trajectory) >= 1 + steps
+    assert all(shipped_pipeline(**{**kw, "estimator": shading_depth}).config.pose_steps == POSEOPT_STEPS
+               for kw in VARIANTS.values() if kw["head"] == "poseopt")
+    _, mlp = _random("mlp")
+    monkeypatch.setattr(head_mod, "load_pose_head", lambda path: (mlp, 32))
+    assert shipped_pipeline(head="mlp", refine=False).config.pose_steps is None
