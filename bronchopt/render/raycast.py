@@ -16,6 +16,7 @@ one scene per worker (a `Raycaster` pickles by its mesh and rebuilds the scene o
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -266,6 +267,15 @@ def _cast_pool(threads: int) -> ThreadPoolExecutor:
                 _POOL.shutdown(wait=False)
             _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="bronchopt-cast")
         return _POOL
+
+
+def _forget_pool() -> None:
+    """In a forked child: the parent's pool threads do not exist there, so a split cast makes a new pool."""
+    global _POOL
+    _POOL = None
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _as_batch_numpy(T: torch.Tensor | np.ndarray) -> np.ndarray:
