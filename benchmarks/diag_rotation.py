@@ -20,40 +20,35 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
+REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_lines  # noqa: E402
 
 from bronchopt.dataset.reader import load_dataset  # noqa: E402
+from bronchopt.geometry.se3 import matrix_to_quat, rotation_angle  # noqa: E402
 from bronchopt.geometry.tum import read_tum  # noqa: E402
 
 
 def roll_tilt(R_true: np.ndarray, R_est: np.ndarray) -> tuple[float, float, float]:
-    """(total, |roll|, tilt) rad of the error rotation `R_true^T R_est`: its angle, the magnitude of
-    its twist about the camera's z axis, and the angle between the two optical axes (its swing)."""
-    E = R_true.T @ R_est
-    total = math.acos(max(-1.0, min(1.0, (np.trace(E) - 1.0) / 2.0)))
+    """(total, |roll|, tilt) rad of the error rotation `E = R_true^T R_est`: its geodesic angle, the
+    magnitude of its twist about the camera's z axis (`2 atan2(q_z, q_w)` of its quaternion), and the
+    angle between the two optical axes (its swing, `acos(E_22)`)."""
+    Rt, Re = torch.tensor(R_true, dtype=torch.float64), torch.tensor(R_est, dtype=torch.float64)
+    E = Rt.T @ Re
+    qx, qy, qz, qw = matrix_to_quat(E).tolist()
+    roll = abs(2.0 * math.atan2(qz, qw))
+    roll = min(roll, 2.0 * math.pi - roll)  # the twist's angle in [0, pi]
     tilt = math.acos(max(-1.0, min(1.0, float(E[2, 2]))))  # z_true . z_est, both in the true frame
-    # twist about z: the rotation left once the swing that takes z to E z is undone
-    z = E[:, 2]
-    axis = np.cross([0.0, 0.0, 1.0], z)
-    s = np.linalg.norm(axis)
-    if s > 1e-12:
-        k = axis / s
-        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        swing = np.eye(3) + s * K + (1 - z[2]) * K @ K  # Rodrigues with sin = s, cos = z[2]
-        twist = swing.T @ E
-    else:
-        twist = E
-    roll = abs(math.atan2(twist[1, 0], twist[0, 0]))
-    return total, roll, tilt
+    return float(rotation_angle(Rt, Re)), roll, tilt
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", help="DATASET=RESULTS")
     ap.add_argument("--label", default="")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/diag_rotation.txt"))
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "diag_rotation.txt")
     args = ap.parse_args()
     rows: dict[str, dict[str, list]] = {"est": defaultdict(list), "init": defaultdict(list)}
     for spec in args.runs:
