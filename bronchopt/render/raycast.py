@@ -38,6 +38,7 @@ _MISS = -1
 _MIN_RAYS_PER_THREAD = 1024
 _POOL_LOCK = threading.Lock()
 _POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0  # its threads
 
 
 @dataclass(frozen=True)
@@ -260,19 +261,19 @@ class Raycaster:
 def _cast_pool(threads: int) -> ThreadPoolExecutor:
     """The process's thread pool for split casts' other pieces, grown to at least `threads` threads
     (made on first use)."""
-    global _POOL
+    global _POOL, _POOL_SIZE
     with _POOL_LOCK:
-        if _POOL is None or _POOL._max_workers < threads:
+        if _POOL is None or _POOL_SIZE < threads:
             if _POOL is not None:
                 _POOL.shutdown(wait=False)
-            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="bronchopt-cast")
+            _POOL, _POOL_SIZE = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="bronchopt-cast"), threads
         return _POOL
 
 
 def _forget_pool() -> None:
     """In a forked child: the parent's pool threads do not exist there, so a split cast makes a new pool."""
-    global _POOL
-    _POOL = None
+    global _POOL, _POOL_SIZE
+    _POOL, _POOL_SIZE = None, 0
 
 
 os.register_at_fork(after_in_child=_forget_pool)
