@@ -8,6 +8,8 @@ centre against the SDF. Results (all written atomically, `summary.json` last):
     <out>/pairs.csv          case, pair_id, level, trans_err_mm, rot_err_rad, ds, nc, si, in_lumen, ms,
                              init_trans_err_mm, init_rot_err_rad (the same pair before correction),
                              confidence (the method's own, NaN when it does not judge itself),
+                             score (the verifier's score of the estimate, lower is better; NaN when the
+                             method does not judge itself),
                              status (ok | failed), error (failed pairs: the exception, one line)
     <out>/poses/<case>.txt   estimated T_world_cam per pair (TUM; the id is the pair id)
     <out>/summary.json       per level and overall: counts (failed too), rates (worse than initial,
@@ -63,7 +65,8 @@ from bronchopt.register.base import Frame, check_result, make_method
 from bronchopt.render.raycast import Raycaster
 
 CSV_COLUMNS = ("case", "pair_id", "level", "trans_err_mm", "rot_err_rad", "ds", "nc", "si", "in_lumen", "ms",
-               "init_trans_err_mm", "init_rot_err_rad", "confidence", "status", "error")
+               "init_trans_err_mm", "init_rot_err_rad", "confidence", "score", "status",
+               "error")
 # Grey level of every pixel of a `blank` frame (RGB).
 BLANK_GREY = 128
 PARTIAL = ".partial"
@@ -94,6 +97,7 @@ class PairResult:
     init_rot_err_rad: float
     pose: np.ndarray  # (4, 4) float64 estimate
     confidence: float = math.nan
+    score: float = math.nan
     status: str = "ok"
     error: str = ""
 
@@ -153,13 +157,14 @@ class _PairScorer:
         T_init = pair.T_init.copy()
         raycaster = self.raycaster(pair.case)
         status, error, pose, confidence = "ok", "", np.array(pair.T_init, dtype=np.float64), math.nan
+        score = math.nan
         t0 = time.perf_counter()
         try:
             result = self.method.register(frame, anatomy, T_init, case.camera)
             if result is None:
                 raise ValueError(f"method {self.method_name!r} returned None instead of a RegistrationResult")
             result = check_result(result, self.method_name)
-            pose, confidence = result.pose, result.confidence
+            pose, confidence, score = result.pose, result.confidence, result.score
         except Exception as e:  # any failure of the method is recorded for its pair, the run goes on
             status, error = "failed", one_line(e)
         ms = 1000.0 * (time.perf_counter() - t0)
@@ -172,7 +177,7 @@ class _PairScorer:
             ds=float(m["ds"]), nc=float(m["nc"]), si=float(m["si"]), in_lumen=bool(m["in_lumen"]), ms=ms,
             init_trans_err_mm=float(translation_error_mm(pair.T_init, T_gt)),
             init_rot_err_rad=float(rotation_error_rad(pair.T_init, T_gt)),
-            pose=pose, confidence=float(confidence), status=status, error=error,
+            pose=pose, confidence=float(confidence), score=float(score), status=status, error=error,
         )
 
 
@@ -204,7 +209,7 @@ def csv_text(results: Sequence[PairResult]) -> str:
     for r in results:
         row = r.row()
         for k in ("trans_err_mm", "rot_err_rad", "ds", "nc", "si", "init_trans_err_mm", "init_rot_err_rad",
-                  "confidence"):
+                  "confidence", "score"):
             row[k] = _fmt_float(row[k])
         row["ms"] = f"{row['ms']:.3f}"
         row["in_lumen"] = int(row["in_lumen"])

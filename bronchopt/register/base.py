@@ -57,12 +57,17 @@ class RegistrationResult:
         timings: stage name -> seconds spent, for latency reports.
         confidence: 0-1, how strongly the frame's evidence supports `pose` over `T_init` (from the
             verifier); NaN when the method does not judge itself. Low confidence means "keep the prior".
+        score: the verifier's score of `pose` (lower is better: the render-and-compare loss against the
+            frame's depth, `register/verify.py`); NaN when the method does not judge itself or the
+            frame has no evidence. With the evidence gate off it is the best candidate's score, what
+            the gate (`VerifierConfig.max_score`) compares.
     """
 
     pose: np.ndarray
     trajectory: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
     confidence: float = float("nan")
+    score: float = float("nan")
 
 
 class Timer:
@@ -159,4 +164,5 @@ def check_result(result: RegistrationResult, name: str) -> RegistrationResult:
     confidence = float(result.confidence)
     if not (math.isnan(confidence) or 0.0 <= confidence <= 1.0):
         raise ValueError(f"method {name!r} returned a confidence outside 0-1 ({confidence})")
-    return RegistrationResult(pose=pose, trajectory=traj, timings=dict(result.timings), confidence=confidence)
+    return RegistrationResult(pose=pose, trajectory=traj, timings=dict(result.timings), confidence=confidence,
+                              score=float(getattr(result, "score", math.nan)))

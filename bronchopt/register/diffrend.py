@@ -251,7 +251,7 @@ class DiffRendMethod:
         if decision.index == 0 and not np.array_equal(trajectory[-1], T_init):
             trajectory = np.concatenate([trajectory, T_init[None]])
         return RegistrationResult(pose=decision.pose, trajectory=trajectory, timings={**timer.seconds, **result.timings},
-                                  confidence=decision.confidence)
+                                  confidence=decision.confidence, score=decision.score)
 
 
 VARIANTS: dict[str, dict] = {

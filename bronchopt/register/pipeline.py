@@ -285,7 +285,7 @@ class BronchOptPipeline:
         if not np.array_equal(trajectory[-1], decision.pose):
             trajectory.append(decision.pose)
         return RegistrationResult(pose=decision.pose, trajectory=np.stack(trajectory), timings=timer.seconds,
-                                  confidence=decision.confidence)
+                                  confidence=decision.confidence, score=decision.score)
 
 
 # --- the shipped methods --------------------------------------------------------------------------

@@ -130,6 +130,11 @@ class Decision:
     scores: np.ndarray
     confidence: float
 
+    @property
+    def score(self) -> float:
+        """The chosen candidate's score (NaN when the frame had no evidence and nothing was scored)."""
+        return float(self.scores[self.index])
+
 
 class Verifier:
     """Scores candidate poses of one case against a frame's evidence (lower is better).
