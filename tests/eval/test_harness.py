@@ -201,7 +201,8 @@ def test_bad_dataset_files_fail_cleanly(bench, tmp_path, capsys):
 # --- failures, resume, replacement, confidence, blank frames, provenance and rerun ------------------
 
 class _Flaky:
-    """`init`, except on the pairs in `fail` (raises) and with a confidence that grows with the pair id."""
+    """`init`, except on the pairs in `fail` (raises), with a confidence that grows with the pair id
+    and a score that is the pair id in thousandths (infinite on every seventh)."""
 
     fail: set = set()
     interrupt_at: int | None = None
@@ -211,7 +212,9 @@ class _Flaky:
             raise KeyboardInterrupt
         if frame.frame_id in _Flaky.fail:
             raise RuntimeError("no convergence\nsecond line")
-        return RegistrationResult(pose=T_init, trajectory=T_init[None], confidence=(frame.frame_id % 10) / 10)
+        score = float("inf") if frame.frame_id % 7 == 0 else frame.frame_id / 1000
+        return RegistrationResult(pose=T_init, trajectory=T_init[None], confidence=(frame.frame_id % 10) / 10,
+                                  score=score)
 
 
 # Named by import path, so that pool workers find it too.
@@ -301,11 +304,14 @@ def test_rerun_into_a_results_folder_replaces_it_and_other_folders_are_refused(b
     assert (mine / "notes.txt").read_text() == "my own file" and len(list(mine.iterdir())) == 1
 
 
-def test_confidence_column_worse_and_precise_rates(bench, tmp_path):
+def test_confidence_and_score_columns_worse_and_precise_rates(bench, tmp_path):
     out = tmp_path / "conf"
     summary = evaluate(bench, FLAKY, out, workers=1, figures=1, progress=False)
     rows = _read_pairs(out / "pairs.csv")
     assert [float(r["confidence"]) for r in rows] == [(int(r["pair_id"]) % 10) / 10 for r in rows]
+    # the method's score of its estimate, infinite ones included (the frame id is the pair id here)
+    assert [float(r["score"]) for r in rows] == [float("inf") if int(r["pair_id"]) % 7 == 0
+                                                 else int(r["pair_id"]) / 1000 for r in rows]
     assert (out / "figures" / "confidence.png").stat().st_size > 10_000
     b = summary["levels"]["all"]
     # The initial pose returned unchanged: never worse; precise exactly where the initial pose already is.
@@ -319,7 +325,7 @@ def test_confidence_column_worse_and_precise_rates(bench, tmp_path):
     # init does not judge itself: NaN confidence, no confidence figure.
     out2 = tmp_path / "init"
     evaluate(bench, "init", out2, workers=1, figures=1, progress=False, max_pairs=3)
-    assert all(r["confidence"] == "nan" for r in _read_pairs(out2 / "pairs.csv"))
+    assert all(r["confidence"] == "nan" and r["score"] == "nan" for r in _read_pairs(out2 / "pairs.csv"))
     assert not (out2 / "figures" / "confidence.png").exists()
 
 
