@@ -108,6 +108,10 @@ class CaseParts:
     refiner: Refiner
     verifier: Verifier
     hypotheses: Hypotheses | None
+    gate_camera: Camera | None = None
+    """the camera the verifier's gate was calibrated for (`calibrate_gate`), None: not calibrated"""
+    gate_scores: np.ndarray | None = None
+    """(N,) the true-pose scores of the calibration views (NaN: no evidence), once calibrated"""
 
     @classmethod
     def build(cls, case: Case, refiner: RefinerConfig, verifier: VerifierConfig,
@@ -118,6 +122,23 @@ class CaseParts:
         ref = Refiner(DepthRenderer(raycaster), case.sdf, refiner)
         return cls(raycaster, ref, Verifier(ref.scene, refiner, verifier),
                    None if hypotheses is None else Hypotheses(case.tree, hypotheses))
+
+    def calibrate_gate(self, case: Case, depth: "DepthSource", camera: Camera) -> float:
+        """Set the verifier's gate to the case's own (`VerifierConfig.case_gate`, `register/gate.py`)
+        for `camera`, once (a later call with the same camera does nothing); seconds spent. Off with
+        `case_gate` None or the true depth (an oracle's truth scores are noise-free)."""
+        cfg = self.verifier.config
+        if cfg.case_gate is None or depth.kind != "estimate" or self.gate_camera == camera:
+            return 0.0
+        from bronchopt.register.gate import calibration_views, case_threshold, true_pose_scores
+
+        t0 = time.perf_counter()
+        views = calibration_views(case, self.raycaster, camera, cfg.case_gate_views)
+        with torch.no_grad():
+            scores = true_pose_scores(views, self.verifier, depth, camera, case.name)
+        self.verifier.max_score = case_threshold(scores, cfg.max_score, cfg.case_gate, cfg.case_gate_quantile)
+        self.gate_camera, self.gate_scores = camera, scores
+        return time.perf_counter() - t0
 
     def starts(self, evidence: Evidence, camera: Camera) -> tuple[np.ndarray | None, float]:
         """The hypotheses near `evidence.T_init` that join the refiner's starts (`(K, 4, 4)`, None
@@ -231,6 +252,7 @@ class DiffRendMethod:
 
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
         parts, setup_s = self.parts_for(case)
+        setup_s += parts.calibrate_gate(case, self.depth, camera)
         T_init = np.asarray(T_init, dtype=np.float64)
         timer = Timer(setup_s=setup_s)
         with timer("depth_s"):

@@ -197,6 +197,7 @@ class BronchOptPipeline:
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
         cfg = self.config
         parts, setup_s = self.parts_for(case)
+        setup_s += parts.calibrate_gate(case, self.depth, camera)
         timer = Timer(setup_s=setup_s)
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)

@@ -67,6 +67,16 @@ class VerifierConfig:
     hypotheses near `T_init`, `CaseParts.starts`; decisions without one skip this gate). None: off.
     Unlike `max_score` it does not depend on the depth network's or the anatomy's score scale
     (BENCHMARKS.md "Session 3: an evidence gate relative to the frame")."""
+    case_gate: float | None = None
+    """the evidence gate scaled to the case (`register/gate.py`): the case's gate becomes
+    `max(max_score, case_gate * Q)`, Q the `case_gate_quantile` of the verifier's scores of the true
+    poses of `case_gate_views` views rendered on the case's own centerline under the training look,
+    with the method's own depth estimate. Set once per case and camera, on its first frame. None: off
+    (and always off with the true depth)."""
+    case_gate_views: int = 32
+    """views rendered for the case's gate."""
+    case_gate_quantile: float = 0.9
+    """the quantile of their true-pose scores the case's gate scales."""
     noise: float = 0.01
     """score scale of the confidence `1 - exp(-gain / noise)`."""
     blank_std: float = 2.0
@@ -93,6 +103,10 @@ class VerifierConfig:
             raise ValueError("relative_gate must be > 0 (None: off)")
         if not self.max_score > 0:
             raise ValueError("max_score must be > 0 (inf: off)")
+        if self.case_gate is not None and not self.case_gate > 0:
+            raise ValueError("case_gate must be > 0 (None: off)")
+        if self.case_gate_views < 1 or not 0.0 <= self.case_gate_quantile <= 1.0:
+            raise ValueError("case_gate_views must be >= 1 and case_gate_quantile in [0, 1]")
         check_literals(self)
 
 
@@ -151,6 +165,8 @@ class Verifier:
         self.config = config
         self.size = refiner.sizes[-1] if config.size is None else config.size
         self._refiner_size = refiner.sizes[-1]
+        self.max_score = config.max_score
+        """the evidence gate in force (`VerifierConfig.max_score`, or the case's own once calibrated)"""
         self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
                                                prior_levels="all", max_rotation_rad=float("inf"),
                                                max_translation_mm=float("inf"))
@@ -240,7 +256,8 @@ class Verifier:
         current pose of a loop): the lowest score, if it beats the incumbent's by at least `min_gain`,
         is at most `max_score` (and, with `relative_gate`, at most that share of the frame's score
         `scale`, when finite) and the frame has evidence; else the incumbent. The confidence is
-        relative to the incumbent. `known (N,)`: scores already computed for this evidence (e.g. the
+        relative to the incumbent. The gate is `self.max_score`: `VerifierConfig.max_score`, or the
+        case's own once `CaseParts.calibrate_gate` has set it. `known (N,)`: scores already computed for this evidence (e.g. the
         refiner's own finest-level losses when `same_as_refiner`, or an earlier decision's), NaN where
         still to be scored; only those are rendered."""
         C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
@@ -258,7 +275,7 @@ class Verifier:
         if not np.isfinite(scores[0]):
             gain = np.inf if np.isfinite(scores[best]) else 0.0
         relative = self.config.relative_gate is not None and np.isfinite(scale)
-        if (best == 0 or gain < self.config.min_gain or not scores[best] <= self.config.max_score
+        if (best == 0 or gain < self.config.min_gain or not scores[best] <= self.max_score
                 or (relative and not scores[best] <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))

@@ -1,0 +1,143 @@
+"""The evidence gate scaled to the case's anatomy (issue 9, session 15), simulated exactly from one
+ungated run per set (BENCHMARKS.md "Session 15: an evidence gate scaled to the case's own anatomy").
+
+    .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt \
+        --pool default=out/s15/sel/SET/ung:SET,SET... [--pool rand=...] [--output FILE]
+    .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt --case-scores out/ct/DATASET ...
+
+With one round and one final decision, a gated run's pose is the ungated run's where that pose's
+verifier score (the `score` column of `pairs.csv`) is at most the gate, and `T_init` elsewhere. So
+each candidate gate is applied to the ungated rows, with no second registration: absolute gates, and
+the case's gate `max(0.005, m * Q90)` of `register/gate.py`, whose Q90 is computed here per case with
+the method's own verifier and depth estimator (the same code the methods run on a case's first
+frame). Phantoms only: never ATM_001 or the held-out looks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from bronchopt.dataset.reader import load_dataset
+from bronchopt.eval.metrics import precise, worse_than_initial
+from bronchopt.register.verify import VerifierConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_lines  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+LEVELS = ("easy", "medium", "hard")
+ABSOLUTE = (0.005, 0.0075, 0.01, 0.015, 0.02)
+FACTORS = (1.0, 1.5, 2.0)
+
+
+def method_for(name: str, factor: float = 1.0):
+    """The shipped `bronchopt` or `diffrend-best` with the case's gate at `factor` (the verifier and
+    depth source the calibration uses)."""
+    if name == "bronchopt":
+        from bronchopt.register.pipeline import VARIANTS, shipped_pipeline
+
+        return shipped_pipeline(**VARIANTS["bronchopt"], verifier=VerifierConfig(case_gate=factor))
+    from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
+
+    return DiffRendMethod(**VARIANTS["diffrend-best"], verifier=VerifierConfig(case_gate=factor))
+
+
+def case_q90(method_name: str, datasets: list[Path]) -> dict[str, tuple[float, int]]:
+    """Case name -> (Q90 of its calibration views' true-pose scores, views with evidence), for every
+    case of the datasets (a name is one mesh: the sets of a group copy the same cases)."""
+    method = method_for(method_name)
+    out: dict[str, tuple[float, int]] = {}
+    for root in datasets:
+        ds = load_dataset(root)
+        for name, case in ds.cases.items():
+            key = name
+            if key in out:
+                continue
+            anatomy = case.anatomy()
+            parts, _ = method.parts_for(anatomy)
+            parts.calibrate_gate(anatomy, method.depth, case.camera)
+            s = parts.gate_scores[np.isfinite(parts.gate_scores)]
+            q = float(np.quantile(s, method.config.verifier.case_gate_quantile)) if len(s) else float("nan")
+            out[key] = (q, len(s))
+            print(f"  case {key}: Q90 {q:.5f} over {len(s)} views; gate at m=1.5: "
+                  f"{max(0.005, 1.5 * q):.5f}", flush=True)
+    return out
+
+
+def rows_of(res_dir: Path, q90: dict) -> list[dict]:
+    """The ungated rows of one set, each with its case's Q90."""
+    with open(res_dir / "pairs.csv") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["q90"] = q90[r["case"]][0]
+    return rows
+
+
+def outcome(rows: list[dict], gate) -> dict[str, np.ndarray]:
+    """Per row: final errors under `gate(row) -> threshold` (the ungated pose where its score is at
+    most the threshold, `T_init` elsewhere)."""
+    t = np.array([float(r["trans_err_mm"]) for r in rows])
+    a = np.array([float(r["rot_err_rad"]) for r in rows])
+    t0 = np.array([float(r["init_trans_err_mm"]) for r in rows])
+    a0 = np.array([float(r["init_rot_err_rad"]) for r in rows])
+    s = np.array([float(r["score"]) for r in rows])
+    th = np.array([gate(r) for r in rows])
+    move = np.isfinite(s) & (s <= th)
+    t, a = np.where(move, t, t0), np.where(move, a, a0)
+    return {"t": t, "a": a, "worse": worse_than_initial(t, a, t0, a0), "precise": precise(t, a), "move": move,
+            "level": np.array([r["level"] for r in rows])}
+
+
+def cells(o: dict) -> str:
+    worst = max(100 * o["worse"][o["level"] == lv].mean() for lv in LEVELS if (o["level"] == lv).any())
+    return (f"{o['t'].mean():.4f} / {o['a'].mean():.5f} | {100 * o['worse'].mean():.2f} ({worst:.1f}) | "
+            f"{100 * o['precise'].mean():.1f} | {100 * (1 - o['move'].mean()):.1f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", choices=("bronchopt", "diffrend-best"), default="bronchopt")
+    parser.add_argument("--pool", action="append", default=[],
+                        help="NAME=RESULTS_PATTERN:SET,SET,...  (RESULTS_PATTERN with SET in it; datasets out/ct/SET)")
+    parser.add_argument("--data", type=Path, default=REPO / "out" / "ct")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    pools = {}
+    for spec in args.pool:
+        name, rest = spec.split("=", 1)
+        pattern, sets = rest.rsplit(":", 1)
+        pools[name] = [(s, Path(pattern.replace("SET", s)), args.data / s) for s in sets.split(",")]
+    datasets = sorted({d for pool in pools.values() for _, _, d in pool})
+    print(f"calibrating the cases of {len(datasets)} sets ({args.method})", flush=True)
+    q90 = case_q90(args.method, datasets)
+    gates = [(f"absolute {t:g}" + (" (shipped)" if t == 0.005 else ""), lambda r, t=t: t) for t in ABSOLUTE]
+    gates += [(f"case max(0.005, {m:g} Q90)", lambda r, m=m: max(0.005, m * r["q90"])) for m in FACTORS]
+    lines = [f"# bench_case_gate.py --method {args.method}", *machine_lines(), ""]
+    lines += [f"case {k}: Q90 {q:.5f} ({n} views)" for k, (q, n) in sorted(q90.items())]
+    for name, pool in pools.items():
+        rows_by_set = {s: rows_of(res, q90) for s, res, _ in pool}
+        groups = {}
+        for s, rows in rows_by_set.items():
+            groups.setdefault(s.split("_")[0], []).extend(rows)
+        everything = [r for rows in rows_by_set.values() for r in rows]
+        lines += ["", f"## pool {name}: {len(everything)} pairs, {len(pool)} sets",
+                  "", "| gate | group | trans mm / rot rad | worse % (worst level) | precise % | kept T_init % |",
+                  "|---|---|---|---|---|---|"]
+        for label, gate in gates:
+            lines.append(f"| {label} | all | {cells(outcome(everything, gate))} |")
+            for g, rows in sorted(groups.items()):
+                lines.append(f"| | {g} | {cells(outcome(rows, gate))} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
