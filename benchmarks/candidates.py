@@ -14,7 +14,7 @@ its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shippe
 `benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_DEPTH_FALLBACK`: instead, `PATH:TAU`, a `DepthFallback` from the shipped estimator to
 the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
-`relative_gate`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
+`relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the shipped `pipeline.POSEOPT_STEPS`, 2 since session 14; the
 head's own 3 before); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
@@ -38,14 +38,18 @@ from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
 from bronchopt.register.verify import VerifierConfig
 
 
-def _verifier() -> VerifierConfig:
+def _verifier(base: VerifierConfig) -> VerifierConfig:
+    """The method's shipped verifier `base` with the environment's changes (see the module docstring)."""
     gate, relative = os.environ.get("BRONCHOPT_MAX_SCORE"), os.environ.get("BRONCHOPT_RELATIVE_GATE")
     changes = {} if gate is None else {"max_score": float(gate)}
     if os.environ.get("BRONCHOPT_FOV"):
         changes["fov"] = os.environ["BRONCHOPT_FOV"]
     if relative is not None:
         changes["relative_gate"] = float(relative)
-    return VerifierConfig(**changes)
+    case_gate = os.environ.get("BRONCHOPT_CASE_GATE")
+    if case_gate is not None:
+        changes["case_gate"] = None if case_gate.lower() == "none" else float(case_gate)
+    return replace(base, **changes)
 
 
 def ensemble_from_spec(spec: str):
@@ -86,7 +90,8 @@ def diffrend_best() -> DiffRendMethod:
     """`diffrend-best` with the environment's depth network, gate and refiner settings (see the module docstring)."""
     args = dict(VARIANTS["diffrend-best"])
     args["config"] = replace(args["config"], **_refiner_overrides())
-    return DiffRendMethod(**args, estimator=_estimator(), verifier=_verifier())
+    args["verifier"] = _verifier(args.get("verifier", VerifierConfig()))
+    return DiffRendMethod(**args, estimator=_estimator())
 
 
 def bronchopt() -> pipeline.BronchOptPipeline:
@@ -102,7 +107,8 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     if steps is not None:
         changes["pose_steps"] = int(steps)
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,
-                                     estimator=_estimator() if depth_env else None, verifier=_verifier())
+                                     estimator=_estimator() if depth_env else None,
+                                     verifier=_verifier(pipeline.PipelineConfig().verifier))
 
 
 def track_refiner() -> DiffRendMethod:
