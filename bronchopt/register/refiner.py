@@ -300,6 +300,16 @@ def target_level(target_depth: np.ndarray | torch.Tensor, camera: Camera, size: 
     return Level(cam, *sample_depth(d, valid, (h, size)), m)
 
 
+def in_trust_region(T: torch.Tensor, T_init: torch.Tensor, config: "RefinerConfig") -> torch.Tensor:
+    """(B,) bool: which poses `T (B, 4, 4)` lie within `config.max_rotation_rad` (rad) and
+    `config.max_translation_mm` (mm, camera centre) of `T_init (4, 4)`; all of them when both are inf."""
+    if config.max_rotation_rad == float("inf") and config.max_translation_mm == float("inf"):
+        return torch.ones(T.shape[0], dtype=torch.bool)
+    angle = rotation_angle(T_init[None], T)
+    shift = (T[:, :3, 3] - T_init[:3, 3]).norm(dim=-1)
+    return (angle <= config.max_rotation_rad) & (shift <= config.max_translation_mm)
+
+
 class Objective:
     """The refiner's loss at one level, for one call: poses `(B, 4, 4)` float64 -> cost `(B,)`, and
     optionally the Levenberg-Marquardt model (gradient and Gauss-Newton matrix w.r.t. a right
@@ -370,13 +380,7 @@ class Objective:
 
     def in_trust_region(self, T: torch.Tensor) -> torch.Tensor:
         """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of `T_init`."""
-        cfg = self.config
-        if cfg.max_rotation_rad == float("inf") and cfg.max_translation_mm == float("inf"):
-            return torch.ones(T.shape[0], dtype=torch.bool)
-        T0 = self.T_init
-        angle = rotation_angle(T0[None], T)
-        shift = (T[:, :3, 3] - T0[:3, 3]).norm(dim=-1)
-        return (angle <= cfg.max_rotation_rad) & (shift <= cfg.max_translation_mm)
+        return in_trust_region(T, self.T_init, self.config)
 
     # --- the tracker prior ------------------------------------------------------------------------
     def prior(self, T: torch.Tensor) -> torch.Tensor:

@@ -35,7 +35,7 @@ from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.images import detect_fov_mask, resize_mask
 from bronchopt.losses.render import logdepth_render_loss
-from bronchopt.register.refiner import Objective, RefinerConfig, Scene, target_level
+from bronchopt.register.refiner import Objective, RefinerConfig, Scene, in_trust_region, target_level
 
 
 @dataclass(frozen=True)
@@ -167,9 +167,10 @@ class Verifier:
         self._refiner_size = refiner.sizes[-1]
         self.max_score = config.max_score
         """the evidence gate in force (`VerifierConfig.max_score`, or the case's own once calibrated)"""
+        # the refiner's trust region is the tracker's error bound: no pose beyond it from `T_init` can
+        # win, whoever proposes it (refiner, hypotheses, pose head)
         self._objective_config = refiner.with_(prior_rot=config.prior_rot, prior_trans=config.prior_trans,
-                                               prior_levels="all", max_rotation_rad=float("inf"),
-                                               max_translation_mm=float("inf"))
+                                               prior_levels="all")
         # what is known of the last evidence scored (the same object, which is never changed in
         # place): whether it has evidence, and its target at each (camera, size); a frame's decisions
         # and scores share them
@@ -204,7 +205,15 @@ class Verifier:
             cost = objective.cost(T)
             if self.config.shading > 0 and evidence.rgb is not None:
                 cost = cost + self.config.shading * self._shading(T, evidence.rgb, level)
-            return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf)).numpy()
+            ok = torch.isfinite(cost) & objective.in_trust_region(T)
+            return torch.where(ok, cost, torch.full_like(cost, np.inf)).numpy()
+
+    def in_region(self, poses: np.ndarray, T_init: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of `poses (N, 4, 4)` lie within the refiner's trust region of `T_init`
+        (`RefinerConfig.max_rotation_rad`, `max_translation_mm`; everywhere when it is off)."""
+        T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
+        T0 = torch.from_numpy(np.array(T_init, dtype=np.float64))
+        return in_trust_region(T, T0, self._objective_config).numpy()
 
     def evidence(self, depth: np.ndarray | torch.Tensor, T_init: np.ndarray, frame) -> Evidence:
         """The evidence of `frame` (`register.base.Frame`) with its `depth (H, W)`: the field of view
@@ -270,6 +279,9 @@ class Verifier:
             todo = np.isnan(scores)
             if todo.any():
                 scores[todo] = self.score(C[todo], evidence, camera)
+            # known scores come from elsewhere (the refiner's losses, anchored at its own start):
+            # the tracker's bound around T_init holds for them too
+            scores[~self.in_region(C, evidence.T_init)] = np.inf
         best = int(np.argmin(scores))  # the first minimum: T_init wins ties
         gain = float(scores[0] - scores[best]) if np.isfinite(scores[best]) else 0.0
         if not np.isfinite(scores[0]):

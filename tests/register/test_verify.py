@@ -192,3 +192,20 @@ def test_a_frames_evidence_check_and_targets_are_made_once_and_equal_fresh_ones(
     blank = Evidence(d, C[1], np.full((camera.height, camera.width, 3), 128, np.uint8))
     assert not verifier.has_evidence(blank) and len(checks) == 2
     assert verifier.decide(C, blank, camera).index == 0
+
+
+def test_no_candidate_beyond_the_trackers_bound_wins_even_with_a_known_score(small_case, renderer, camera):
+    T_gt = centerline_poses(small_case, n=1, seed=9)[0]
+    d = true_depth(renderer, T_gt, camera)
+    T_far = T_gt.copy()
+    T_far[:3, 3] += 3.0 * T_gt[:3, 0]  # T_init 3 mm off; the truth is 3 mm from it
+    bounded = Verifier(Refiner(renderer, small_case.sdf).scene, RefinerConfig(max_translation_mm=2.0))
+    free = Verifier(bounded.scene)
+    ev = Evidence(d, T_far)
+    assert np.isfinite(free.score(T_gt, ev, camera)).all()
+    assert np.isinf(bounded.score(T_gt, ev, camera)).all()  # beyond 2 mm of T_init: inf
+    np.testing.assert_array_equal(bounded.in_region(np.stack([T_far, T_gt]), T_far), [True, False])
+    assert free.decide(np.stack([T_far, T_gt]), ev, camera).index == 1
+    assert bounded.decide(np.stack([T_far, T_gt]), ev, camera).index == 0
+    # a score known from elsewhere (the refiner's loss) does not get a pose past the bound either
+    assert bounded.decide(np.stack([T_far, T_gt]), ev, camera, known=np.array([np.nan, 0.0])).index == 0
