@@ -194,7 +194,8 @@ class CaseParts:
         # LM needs no autograd (analytic Jacobians), and the result leaves as numpy: inference mode,
         # ~5-7 % faster than no_grad in its many small operations. Adam's steps need autograd.
         with torch.inference_mode(self.refiner.config.optimizer == "lm"):
-            result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask)
+            result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask,
+                                         bound_centre=None if T0 is evidence.T_init else evidence.T_init)
         return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings}, scale=scale)
 
 

@@ -320,17 +320,20 @@ class Objective:
         scene: the case's renderer and SDF.
         config: the refiner's settings (loss weights, Huber delta, priors, trust region).
         level: the target at this level's size.
-        T_init: (4, 4) float64 the tracked pose the prior and the trust region refer to.
+        T_init: (4, 4) float64 the pose the prior (and, by default, the trust region) refer to.
         prior_on: whether the tracker prior is part of this level's loss.
         clock: where the seconds of Embree casts are added (a fresh one if None).
+        bound_centre: (4, 4) float64 the pose the trust region is centred on, when not `T_init`
+            (e.g. the tracked pose, while the prior refers to the pose head's proposal).
     """
 
     def __init__(self, scene: Scene, config: "RefinerConfig", level: Level, T_init: torch.Tensor,
-                 prior_on: bool, clock: CastClock | None = None) -> None:
+                 prior_on: bool, clock: CastClock | None = None, bound_centre: torch.Tensor | None = None) -> None:
         self.scene = scene
         self.config = config
         self.level = level
         self.T_init = T_init
+        self.bound_centre = T_init if bound_centre is None else bound_centre
         self.prior_on = prior_on and (config.prior_rot > 0 or config.prior_trans > 0)
         self.clock = CastClock() if clock is None else clock
 
@@ -379,8 +382,8 @@ class Objective:
                 + self.prior(T))
 
     def in_trust_region(self, T: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of `T_init`."""
-        return in_trust_region(T, self.T_init, self.config)
+        """(B,) bool: poses within `max_rotation_rad` / `max_translation_mm` of `bound_centre`."""
+        return in_trust_region(T, self.bound_centre, self.config)
 
     # --- the tracker prior ------------------------------------------------------------------------
     def prior(self, T: torch.Tensor) -> torch.Tensor:
@@ -585,21 +588,25 @@ class Refiner:
 
     def refine(self, T_init: np.ndarray | torch.Tensor, target_depth: np.ndarray | torch.Tensor,
                camera: Camera, starts: np.ndarray | torch.Tensor | None = None,
-               mask: np.ndarray | torch.Tensor | None = None) -> RefineResult:
+               mask: np.ndarray | torch.Tensor | None = None,
+               bound_centre: np.ndarray | torch.Tensor | None = None) -> RefineResult:
         """Refine `T_init (4, 4)` T_world_cam (mm) against `target_depth (H, W)` for `camera` (H, W).
 
         `target_depth` is positive where known, at any scale (a relative estimate) or in mm (the true
         depth); 0 or non-finite values mark unknown pixels. `starts (S, 4, 4)`: extra starting poses
         (e.g. hypotheses) after the config's rotations of `T_init`; the prior and the trust region
         still refer to `T_init`. `mask (H, W)` bool: the pixels compared (the scope's field of view;
-        None: all).
+        None: all). `bound_centre (4, 4)`: the pose the trust region is centred on instead (the
+        tracked pose, when `T_init` is another method's proposal); starts beyond it are dropped,
+        `T_init` itself always kept.
         """
         cfg = self.config
         t_start = time.perf_counter()
         clock = CastClock()
         T0 = _as_pose(T_init)
         levels = {size: target_level(target_depth, camera, size, mask) for size in set(cfg.sizes)}  # a size may repeat
-        objectives = [Objective(self.scene, cfg, levels[size], T0, self.prior_at(li), clock)
+        centre = None if bound_centre is None else _as_pose(bound_centre)
+        objectives = [Objective(self.scene, cfg, levels[size], T0, self.prior_at(li), clock, centre)
                       for li, size in enumerate(cfg.sizes)]
         final = objectives[-1]
 
@@ -608,6 +615,10 @@ class Refiner:
             clearance = -float(sample_sdf(T0[None, :3, 3], self.scene.sdf, self.scene.world_to_index)[0])
             axial = axial if clearance >= cfg.start_axial_clearance_mm else ()
         T = _starts(T0, tuple(a for a in cfg.start_angles_rad if a <= cfg.max_rotation_rad), axial)  # (B, 4, 4)
+        if centre is not None:  # the starts about T_init, within the region about the centre (T_init kept)
+            keep = final.in_trust_region(T)
+            keep[0] = True
+            T = T[keep]
         if starts is not None:
             extra = _as_pose(starts).reshape(-1, 4, 4)
             T = torch.cat([T, extra[final.in_trust_region(extra)]])

@@ -195,8 +195,13 @@ def test_anchor_current_adds_the_heads_proposal_to_the_starts_of_diffrend(bench)
     alone = DiffRendMethod(trust, depth="oracle", verifier=ungated).register(frame, anatomy, pair.T_init, case.camera)
     np.testing.assert_array_equal(results["current"].pose, alone.pose)
     assert not np.allclose(alone.pose, pair.T_init)  # the refiner did move
-    # anchored at the head's step (the paper's loop), the refiner's trust region is around that step
-    assert not np.allclose(results["head"].pose, alone.pose, atol=1e-6)
+    # anchored at the head's step (the paper's loop), the trust region is still the tracker's bound
+    # around T_init: the refiner's chain from the head's step, 5 mm out, cannot leave it, and
+    # nothing beyond 2 mm of T_init is chosen
+    for T in results["head"].trajectory[1:]:
+        if np.linalg.norm(T[:3, 3] - away[:3, 3]) > 1e-9:  # the head's proposal itself, as proposed
+            assert np.linalg.norm(T[:3, 3] - pair.T_init[:3, 3]) <= 2.0 + 1e-9
+    assert np.linalg.norm(results["head"].pose[:3, 3] - pair.T_init[:3, 3]) <= 2.0 + 1e-9
 
 
 @pytest.mark.parametrize("anchor", ["head", "current"])

@@ -194,6 +194,24 @@ def test_trust_region_bounds_every_visited_pose(small_case, renderer, camera):
         assert translation_error_mm(T, T0) <= 1.0 + 1e-9
 
 
+def test_a_trust_region_centred_elsewhere_bounds_every_pose_but_the_start(small_case, renderer, camera):
+    """`bound_centre`: the region around the tracked pose while the refiner starts from a proposal."""
+    ref = Refiner(renderer, small_case.sdf, RefinerConfig(max_rotation_rad=0.3, max_translation_mm=1.5))
+    T_gt = centerline_poses(small_case, n=1, seed=8)[0]
+    d = true_depth(renderer, T_gt, camera)
+    centre = _perturb(T_gt, 2.0, 0.2, np.random.default_rng(9))
+    T0 = _perturb(centre, 1.0, 0.1, np.random.default_rng(10))  # the proposal, inside the region
+    res = ref.refine(T0, d, camera, bound_centre=centre)
+    assert len(res.trajectory) > 1
+    np.testing.assert_array_equal(res.trajectory[0], T0)
+    for T in res.trajectory:
+        assert rotation_error_rad(T, centre) <= 0.3 + 1e-9
+        assert translation_error_mm(T, centre) <= 1.5 + 1e-9
+    # centred on the start itself, it is the plain trust region, to the bit
+    same = ref.refine(T0, d, camera, bound_centre=T0)
+    np.testing.assert_array_equal(same.pose, ref.refine(T0, d, camera).pose)
+
+
 def test_tracker_prior_gradient_matches_finite_differences(small_case, renderer, camera):
     ref = Refiner(renderer, small_case.sdf, RefinerConfig(prior_rot=0.7, prior_trans=0.3, prior_levels="all"))
     torch.manual_seed(0)
