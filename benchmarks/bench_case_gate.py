@@ -62,7 +62,7 @@ def case_q90(method_name: str, datasets: list[Path]) -> dict[str, tuple[float, i
             parts, _ = method.parts_for(anatomy)
             parts.calibrate_gate(anatomy, method.depth, case.camera)
             s = parts.gate_scores[np.isfinite(parts.gate_scores)]
-            q = float(np.quantile(s, method.config.verifier.case_gate_quantile)) if len(s) else float("nan")
+            q = float(np.quantile(s, parts.verifier.config.case_gate_quantile)) if len(s) else float("nan")
             out[key] = (q, len(s))
             print(f"  case {key}: Q90 {q:.5f} over {len(s)} views; gate at m=1.5: "
                   f"{max(0.005, 1.5 * q):.5f}", flush=True)

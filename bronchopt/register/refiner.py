@@ -61,6 +61,16 @@ from bronchopt.render.diff import DepthRenderer
 _CONVERGED = 1e-4
 _MAX_DAMPING = 1e4
 
+TRACKER_BOUND_MM = 5.0 * math.sqrt(3.0)
+"""The tracker's worst camera-centre error (mm) that registration assumes: a benchmark's initial pose
+is the truth moved by at most ±5 mm along each camera axis (`SamplingConfig` benchmark mode, the
+paper's range), so at most 5·√3 = 8.66 mm from it. The trust region of the registration methods
+(`RefinerConfig.search`): no candidate further than this from the tracked pose can be right. Set
+it to your own tracker's worst error (session 15, BENCHMARKS.md "Session 15, rule 2")."""
+TRACKER_BOUND_RAD = math.radians(25.0) * math.sqrt(3.0)
+"""The tracker's worst rotation error (rad) that registration assumes: ±25° per axis of the
+rotation vector, so at most 25°·√3 = 0.756 rad (see `TRACKER_BOUND_MM`)."""
+
 
 @dataclass(frozen=True)
 class RefinerConfig:
@@ -201,9 +211,14 @@ class RefinerConfig:
         Since session 11 it also fits the estimate's log-depth exponent within 1 ± 0.15
         (`contrast_fit`): on 3,360 phantom pairs of four groups `diffrend-best`'s mean error fell
         0.691 → 0.591 mm and 0.1119 → 0.1020 rad at the same share made worse (BENCHMARKS.md "Session
-        11"). The oracle methods, whose true depth has no power law to remove, set it to 0."""
+        11"). The oracle methods, whose true depth has no power law to remove, set it to 0.
+        Since session 15 its trust region is the tracker's bound (`TRACKER_BOUND_MM`, `_RAD`) around
+        the tracked pose, and the verifier holds every candidate to it: on 1,920 fresh phantom pairs
+        `bronchopt` went from 0.533 mm / 0.0979 rad / 2.0 % worse to 0.494 / 0.0898 / 1.35 %, and
+        `diffrend-best` from 0.555 / 0.0981 / 1.6 % to 0.530 / 0.0929 / 1.5 % (BENCHMARKS.md "Session
+        15, rule 2" and "rule 3")."""
         return cls(**{"prior_rot": 0.02, "select": "final", "start_angles_rad": (0.25,), "contrast_fit": 0.15,
-                      **overrides})
+                      "max_rotation_rad": TRACKER_BOUND_RAD, "max_translation_mm": TRACKER_BOUND_MM, **overrides})
 
     def with_(self, **changes) -> "RefinerConfig":
         return replace(self, **changes)

@@ -324,3 +324,22 @@ def test_a_cost_without_the_lm_model_equals_the_cost_with_it(small_case, rendere
         with_model = obj.evaluate(T, with_model=True)
         assert with_model.grad is not None
         assert torch.equal(obj.evaluate(T, with_model=False).cost, with_model.cost)
+
+
+def test_the_registration_methods_hold_candidates_to_the_benchmarks_largest_initial_error():
+    """The trust region of `RefinerConfig.search()` is the tracker's bound: a benchmark's initial pose
+    is at most √3 times the per-axis perturbation bounds from the truth. The tracking refiner keeps none."""
+    from bronchopt.dataset.sampling import SamplingConfig
+    from bronchopt.register.diffrend import VARIANTS
+    from bronchopt.register.pipeline import pipeline_refiner
+    from bronchopt.register.refiner import TRACKER_BOUND_MM, TRACKER_BOUND_RAD
+    from bronchopt.register.tracking import TRACK_REFINER
+
+    bench = SamplingConfig.for_mode("benchmark")
+    assert TRACKER_BOUND_MM == pytest.approx(bench.max_trans_mm * np.sqrt(3))
+    assert TRACKER_BOUND_RAD == pytest.approx(bench.max_rot_rad * np.sqrt(3))
+    for config in (RefinerConfig.search(), pipeline_refiner(), VARIANTS["diffrend-best"]["config"],
+                   VARIANTS["diffrend-oracle"]["config"]):
+        assert (config.max_rotation_rad, config.max_translation_mm) == (TRACKER_BOUND_RAD, TRACKER_BOUND_MM)
+    tracking = RefinerConfig(**TRACK_REFINER)
+    assert tracking.max_rotation_rad == float("inf") and tracking.max_translation_mm == float("inf")
