@@ -18,7 +18,9 @@ always first, then refiner results, hypotheses, pose-head steps...) are scored i
 replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence
 (`has_evidence`: not blank, black or saturated), the best score is at most `max_score` (the evidence
 gate: when the frame's depth fits no candidate well, the depth estimate is unreliable and the score's
-ranking is no evidence), and it scores at least `min_gain` below the incumbent. Its confidence is
+ranking is no evidence), and it scores at least `min_gain` below the incumbent. A candidate beyond the
+refiner's trust region around `T_init` (the tracker's worst error, `refiner.TRACKER_BOUND_MM` and
+`_RAD` in the registration methods) scores `inf`, whoever proposed it. Its confidence is
 `1 - exp(-gain / noise)` (0 when `T_init` is kept): how much better than `T_init` the result scores
 relative to the score's noise.
 """
