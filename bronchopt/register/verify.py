@@ -74,7 +74,9 @@ class VerifierConfig:
     `max(max_score, case_gate * Q)`, Q the `case_gate_quantile` of the verifier's scores of the true
     poses of `case_gate_views` views rendered on the case's own centerline under the training look,
     with the method's own depth estimate. Set once per case and camera, on its first frame. None: off
-    (and always off with the true depth)."""
+    (and always off with the true depth). Off by default: on 3,360 phantom pairs m = 1-2 lowered
+    `bronchopt`'s mean errors (0.515 -> 0.47 mm, 0.0996 -> 0.095 rad) but made 2.9-3.0 % of pairs worse
+    against 1.7 %, 4.6-4.8 % on the noisy segmentations (BENCHMARKS.md "Session 15", rule 1)."""
     case_gate_views: int = 32
     """views rendered for the case's gate."""
     case_gate_quantile: float = 0.9
