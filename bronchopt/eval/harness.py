@@ -65,8 +65,7 @@ from bronchopt.register.base import Frame, check_result, make_method
 from bronchopt.render.raycast import Raycaster
 
 CSV_COLUMNS = ("case", "pair_id", "level", "trans_err_mm", "rot_err_rad", "ds", "nc", "si", "in_lumen", "ms",
-               "init_trans_err_mm", "init_rot_err_rad", "confidence", "score", "status",
-               "error")
+               "init_trans_err_mm", "init_rot_err_rad", "confidence", "score", "status", "error")
 # Grey level of every pixel of a `blank` frame (RGB).
 BLANK_GREY = 128
 PARTIAL = ".partial"

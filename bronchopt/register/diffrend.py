@@ -35,6 +35,7 @@ from bronchopt.case import Case
 from bronchopt.geometry.camera import Camera
 from bronchopt.images import resize_map, rgb_to_tensor
 from bronchopt.register.base import Frame, RegistrationResult, Timer
+from bronchopt.register.gate import calibration_views, case_threshold, true_pose_scores
 from bronchopt.register.hypotheses import HypothesisConfig, Hypotheses
 from bronchopt.register.refiner import RefineResult, Refiner, RefinerConfig
 from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
@@ -130,8 +131,6 @@ class CaseParts:
         cfg = self.verifier.config
         if cfg.case_gate is None or depth.kind != "estimate" or self.gate_camera == camera:
             return 0.0
-        from bronchopt.register.gate import calibration_views, case_threshold, true_pose_scores
-
         t0 = time.perf_counter()
         views = calibration_views(case, self.raycaster, camera, cfg.case_gate_views)
         with torch.no_grad():
@@ -194,8 +193,9 @@ class CaseParts:
         # LM needs no autograd (analytic Jacobians), and the result leaves as numpy: inference mode,
         # ~5-7 % faster than no_grad in its many small operations. Adam's steps need autograd.
         with torch.inference_mode(self.refiner.config.optimizer == "lm"):
+            # the trust region is the tracker's bound: around the tracked pose, whatever T0 is
             result = self.refiner.refine(T0, evidence.depth, camera, starts=starts, mask=evidence.mask,
-                                         bound_centre=None if T0 is evidence.T_init else evidence.T_init)
+                                         bound_centre=evidence.T_init)
         return replace(result, timings={"hypotheses_s": t1 - t0, **result.timings}, scale=scale)
 
 
