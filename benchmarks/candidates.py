@@ -14,7 +14,8 @@ its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shippe
 `benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_DEPTH_FALLBACK`: instead, `PATH:TAU`, a `DepthFallback` from the shipped estimator to
 the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
-`relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
+`relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_VERIFIER`: JSON
+`VerifierConfig` fields (after the others), e.g. `{"shading": 0.3}`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
 encoder and pose-head files under their shipped names (default: the package's); `BRONCHOPT_POSE_STEPS`:
 the pose head's steps per round (default: the shipped `pipeline.POSEOPT_STEPS`, 2 since session 14; the
 head's own 3 before); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
@@ -49,6 +50,7 @@ def _verifier(base: VerifierConfig) -> VerifierConfig:
     case_gate = os.environ.get("BRONCHOPT_CASE_GATE")
     if case_gate is not None:
         changes["case_gate"] = None if case_gate.lower() == "none" else float(case_gate)
+    changes.update(json.loads(os.environ.get("BRONCHOPT_VERIFIER") or "{}"))
     return replace(base, **changes)
 
 

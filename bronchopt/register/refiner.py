@@ -54,7 +54,7 @@ from bronchopt.geometry.se3 import rotation_angle, se3_exp, vee
 from bronchopt.images import sample_depth
 from bronchopt.losses.render import logdepth_render_loss, logdepth_residual, logdepth_residual_loss, msssim_render_loss
 from bronchopt.losses.sdf import SDFLossConfig, sdf_loss, sdf_loss_derivatives
-from bronchopt.render.diff import DepthRenderer
+from bronchopt.render.diff import DepthRenderer, DepthResult
 
 
 # An LM hypothesis stops when its step is below this (mm and rad) or its damping reaches the maximum.
@@ -265,6 +265,7 @@ class _Eval:
     cost: torch.Tensor  # (B,) float64, inf where not finite
     grad: torch.Tensor | None = None  # (B, 6) float64
     hess: torch.Tensor | None = None  # (B, 6, 6) float64
+    render: DepthResult | None = None  # the depth rendered at the poses, when asked (`keep_render`)
 
 
 class CastClock:
@@ -357,9 +358,10 @@ class Objective:
         """(B,) float64 loss of poses `T (B, 4, 4)`, inf where not finite."""
         return self.evaluate(T).cost
 
-    def evaluate(self, T: torch.Tensor, with_model: bool = False) -> _Eval:
+    def evaluate(self, T: torch.Tensor, with_model: bool = False, keep_render: bool = False) -> _Eval:
         """Loss of poses `T (B, 4, 4)` float64; with the LM model (gradient and Gauss-Newton matrix
-        w.r.t. a right increment) if asked."""
+        w.r.t. a right increment) if asked; with `keep_render` (no model), also the rendered depth and
+        its faces (the verifier's shading term reuses the cast)."""
         cfg, level = self.config, self.level
         tri = self._cast(T)
         with torch.no_grad():
@@ -377,7 +379,7 @@ class Objective:
             cost = cfg.lambda_r * render + cfg.lambda_s * f + self.prior(T)
             cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, np.inf))
             if not with_model:
-                return _Eval(cost)
+                return _Eval(cost, render=dr if keep_render else None)
             grad, hess = self._render_model(dr, residual)
             self.add_prior_model(T, grad, hess)
             # SDF term: the centre moves by R v to first order (omega does not move it), so

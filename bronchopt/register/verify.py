@@ -9,7 +9,8 @@ camera in the lumen (`refiner.Objective`, with the prior off). Optional terms, e
 paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 
 - `prior_rot`, `prior_trans`: the tracker prior w.r.t. `T_init` (a MAP score);
-- `shading`: the brightness a point light at the tip must produce, `albedo * cos(incidence) / r^2`,
+- `shading`: the brightness a point light at the tip must produce, `cos(incidence) / (r^2 + eps^2)`
+  times the lens's vignetting (the light model of the training look, `render/appearance.py`),
   against the frame's linearised grey level, with the same scale-invariant robust log loss (the
   unknown albedo and exposure become a per-image offset in log).
 
@@ -35,8 +36,10 @@ import torch
 
 from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
-from bronchopt.images import detect_fov_mask, resize_mask
+from bronchopt.images import detect_fov_mask, resize_mask, rgb_to_tensor
 from bronchopt.losses.render import logdepth_render_loss
+from bronchopt.render.appearance import AppearanceConfig
+from bronchopt.render.sensor import vignette
 from bronchopt.register.refiner import Objective, RefinerConfig, Scene, in_trust_region, target_level
 
 
@@ -52,8 +55,14 @@ class VerifierConfig:
     """weight (per mm^2) of the tracker prior on the camera centre (0: off)."""
     shading: float = 0.0
     """weight of the shading-consistency term (0: off)."""
-    gamma: float = 2.2
+    gamma: float = AppearanceConfig().gamma
     """display gamma of the frames (the shading term linearises the image with it)."""
+    shading_falloff_mm: float = AppearanceConfig().falloff_epsilon_mm
+    """softening length (mm) of the light's inverse-square falloff in the shading term,
+    `1 / (r^2 + eps^2)`, as in the training look (`AppearanceConfig.falloff_epsilon_mm`)."""
+    shading_vignetting: float = AppearanceConfig().vignetting_strength
+    """the lens's vignetting strength in the shading term (`render.sensor.vignette`), as in the
+    training look (`AppearanceConfig.vignetting_strength`); 0: none."""
     min_gain: float = 0.0
     """a candidate replaces `T_init` only if it scores at least this much lower (score units)."""
     max_score: float = 0.005
@@ -103,6 +112,8 @@ class VerifierConfig:
             raise ValueError("size must be >= 8 px")
         if min(self.prior_rot, self.prior_trans, self.shading, self.min_gain) < 0 or self.noise <= 0:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
+        if not (self.shading_falloff_mm >= 0 and 0.0 <= self.shading_vignetting <= 1.0 and self.gamma > 0):
+            raise ValueError("shading_falloff_mm must be >= 0 (mm), shading_vignetting in [0, 1] and gamma > 0")
         if self.relative_gate is not None and not self.relative_gate > 0:
             raise ValueError("relative_gate must be > 0 (None: off)")
         if not self.max_score > 0:
@@ -206,11 +217,32 @@ class Verifier:
             T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
             level = self._level(evidence, camera, self.size if size is None else size)
             objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
-            cost = objective.cost(T)
-            if self.config.shading > 0 and evidence.rgb is not None:
-                cost = cost + self.config.shading * self._shading(T, evidence.rgb, level)
+            shading = self.config.shading > 0 and evidence.rgb is not None
+            result = objective.evaluate(T, keep_render=shading)
+            cost = result.cost
+            if shading:  # from the same cast as the depth
+                cost = cost + self.config.shading * self._shading(T, result.render, evidence, level)
             ok = torch.isfinite(cost) & objective.in_trust_region(T)
             return torch.where(ok, cost, torch.full_like(cost, np.inf)).numpy()
+
+    def depth_fit(self, pose: np.ndarray, evidence: Evidence, camera: Camera) -> float:
+        """The depth part of `pose (4, 4)`'s score: the refiner's loss at the verifier's size, without
+        the extra terms (the evidence gates judge it: how well the frame's depth fits the best
+        candidate). It is the score itself when the verifier adds no term."""
+        if not self._extra_terms:
+            return float(self.score(pose, evidence, camera)[0])
+        with torch.inference_mode():
+            T = torch.from_numpy(np.array(pose, dtype=np.float64)).reshape(1, 4, 4)
+            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
+            objective = Objective(self.scene, self._objective_config, self._level(evidence, camera, self.size),
+                                  T_init, prior_on=False)
+            cost = objective.cost(T)
+            return float(cost[0]) if bool(torch.isfinite(cost[0])) else np.inf
+
+    @property
+    def _extra_terms(self) -> bool:
+        cfg = self.config
+        return cfg.shading > 0 or cfg.prior_rot > 0 or cfg.prior_trans > 0
 
     def in_region(self, poses: np.ndarray, T_init: np.ndarray) -> np.ndarray:
         """(N,) bool: which of `poses (N, 4, 4)` lie within the refiner's trust region of `T_init`
@@ -291,32 +323,44 @@ class Verifier:
         if not np.isfinite(scores[0]):
             gain = np.inf if np.isfinite(scores[best]) else 0.0
         relative = self.config.relative_gate is not None and np.isfinite(scale)
-        if (best == 0 or gain < self.config.min_gain or not scores[best] <= self.max_score
-                or (relative and not scores[best] <= self.config.relative_gate * scale)):
+        # the gates judge the depth's fit alone (the score itself when no term is added)
+        fit = scores[best] if not self._extra_terms or best == 0 else self.depth_fit(C[best], evidence, camera)
+        if (best == 0 or gain < self.config.min_gain or not fit <= self.max_score
+                or (relative and not fit <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
 
-    def _shading(self, T: torch.Tensor, rgb: np.ndarray, level) -> torch.Tensor:
+    def _shading(self, T: torch.Tensor, render, evidence: Evidence, level) -> torch.Tensor:
         """(B,) robust scale-invariant log difference between the predicted irradiance
-        `cos(incidence) / r^2` of a point light at the camera centre and the frame's linear grey level
-        at the `level`'s camera size (clipped pixels and those outside its field of view are unknown)."""
-        from bronchopt.images import rgb_to_tensor
-
-        camera = level.camera
-        img = rgb_to_tensor(np.ascontiguousarray(rgb))[None].mean(1, keepdim=True)  # (1, 1, H, W) [0, 1]
-        img = torch.nn.functional.interpolate(img, size=(camera.height, camera.width), mode="area")[:, 0]
-        known = (img > 0.03) & (img < 0.97)
-        linear = torch.where(known, img.clamp_min(1e-6) ** self.config.gamma, torch.zeros_like(img))
-        hits = self.scene.renderer.raycaster.cast(T, camera)
+        `vignette * cos(incidence) / (r^2 + eps^2)` of a point light at the camera centre and the
+        frame's linear grey level at the `level`'s camera size (clipped pixels and those outside its
+        field of view are unknown). `render`: the depth and faces rendered at `T (B, 4, 4)` for that
+        camera (`refiner.Objective.evaluate(keep_render=True)`)."""
+        cfg, camera = self.config, level.camera
+        linear, known = self._linear_grey(evidence, camera)
         rays = camera.ray_directions(dtype=torch.float32)
         ray_len = torch.linalg.vector_norm(rays, dim=-1)
-        n_cam = hits.normals_cam(T)
+        n_world = self.scene.renderer.raycaster.face_normals_of(render.tri_id)  # (B, H, W, 3)
+        n_cam = n_world @ T[:, None, :3, :3].to(torch.float32)  # rows R^T n
         n_dot_d = n_cam[..., 0] * rays[..., 0] + n_cam[..., 1] * rays[..., 1] + n_cam[..., 2]
         cos = (-n_dot_d / ray_len).clamp_min(0.0)
-        r = hits.depth * ray_len
-        pred = cos / r.clamp_min(1e-3).square()
-        valid = (hits.depth > 0) & (cos > 0.05)
+        r = render.depth.to(torch.float32) * ray_len
+        pred = cos / (r.square() + cfg.shading_falloff_mm**2).clamp_min(1e-6)
+        if cfg.shading_vignetting > 0:
+            pred = pred * vignette(camera, cfg.shading_vignetting)
+        valid = render.valid & (cos > 0.05)
         if level.mask is not None:
             valid, known = valid & level.mask, known & level.mask
         # the same robust scale-invariant log comparison as the depth term, on irradiance
         return logdepth_render_loss(pred, valid, linear, known).to(torch.float64)
+
+    def _linear_grey(self, evidence: Evidence, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's linear grey level `(1, H, W)` at `camera`'s size and where it is known (not
+        clipped), made once per evidence and camera."""
+        memo = self._memo_of(evidence).setdefault("grey", {})
+        if camera not in memo:
+            img = rgb_to_tensor(np.ascontiguousarray(evidence.rgb))[None].mean(1, keepdim=True)  # (1, 1, H, W)
+            img = torch.nn.functional.interpolate(img, size=(camera.height, camera.width), mode="area")[:, 0]
+            known = (img > 0.03) & (img < 0.97)
+            memo[camera] = (torch.where(known, img.clamp_min(1e-6) ** self.config.gamma, torch.zeros_like(img)), known)
+        return memo[camera]

@@ -160,8 +160,7 @@ def shade(
     specular = config.specular_strength * cos_incidence.pow(config.shininess)[..., None]
     radiance = config.light_intensity * falloff[..., None] * (diffuse + specular)
 
-    vignette = 1.0 - config.vignetting_strength * (1.0 - ray_len.pow(-4.0))
-    linear = radiance * vignette[None, :, :, None] * valid[..., None]
+    linear = radiance * sensor.vignette(camera, config.vignetting_strength)[None, :, :, None] * valid[..., None]
     if config.auto_exposure:
         linear = linear * exposure_gain(linear, valid, config)[:, None, None, None]
     image = linear.clamp(0.0, 1.0).pow(1.0 / config.gamma).permute(0, 3, 1, 2).contiguous()

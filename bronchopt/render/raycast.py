@@ -231,6 +231,11 @@ class Raycaster:
             self._vertex_normals = np.divide(acc, length, out=np.zeros_like(acc), where=length > 0).astype(np.float32)
         return self._vertex_normals
 
+    def face_normals_of(self, tri_id: torch.Tensor) -> torch.Tensor:
+        """World normals `(..., 3)` float32 of the faces `tri_id (...)` (int, -1: a miss, normal 0)."""
+        ids = tri_id.numpy()
+        return torch.from_numpy(np.take(self._normals_pad, ids, axis=0))
+
     def cast(self, T_world_cam: torch.Tensor | np.ndarray, camera: Camera) -> RayHits:
         """Cast one ray per pixel from each pose.
 
