@@ -19,7 +19,7 @@
     (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
     estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`;
     `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`;
-    `+stepsN`: `PipelineConfig.pose_steps`);
+    `+stepsN`: `PipelineConfig.pose_steps`; `+shadingW`: the verifier's shading weight);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -243,12 +243,18 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                 method.config = replace(method.config, other_start=extra == "other")
             elif extra.startswith("steps"):  # `PipelineConfig.pose_steps`, e.g. +steps3
                 method.config = replace(method.config, pose_steps=int(extra[5:]))
+            elif extra.startswith("shading"):  # the verifier's `shading` weight, e.g. +shading0
+                w = float(extra[7:])
+                if hasattr(method, "verifier"):  # a DiffRend method
+                    method.verifier = replace(method.verifier, shading=w)
+                else:
+                    method.config = replace(method.config, verifier=replace(method.config.verifier, shading=w))
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
             else:
                 raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
-                                 "+keepN, +stepsN)")
+                                 "+keepN, +stepsN, +shadingW)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

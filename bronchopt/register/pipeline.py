@@ -70,7 +70,7 @@ from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
 from bronchopt.register.hypotheses import HypothesisConfig
 from bronchopt.register.refiner import RefinerConfig
-from bronchopt.register.verify import Evidence, VerifierConfig
+from bronchopt.register.verify import Evidence, VerifierConfig, registration_verifier
 
 __all__ = ["PipelineConfig", "BronchOptPipeline", "POSEOPT_STEPS", "VARIANTS", "pipeline_refiner", "shipped_pipeline",
            "variant"]
@@ -105,7 +105,8 @@ class PipelineConfig:
         refiner: the refiner's settings (j = its steps); default `pipeline_refiner()`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
-        verifier: the verifier's settings.
+        verifier: the verifier's settings (default `registration_verifier()`: with the shading term; the
+            paper's loop keeps `VerifierConfig()`, without it).
         anchor: what the refiner is anchored at each round, i.e. its first start and the pose its
             tracker prior, trust region and rotation starts refer to. `head` (the paper's loop): the
             head's last step. `current`: the round's current pose (`T_init` in the first round, the
@@ -131,7 +132,7 @@ class PipelineConfig:
     refiner: RefinerConfig = field(default_factory=pipeline_refiner)
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
-    verifier: VerifierConfig = field(default_factory=VerifierConfig)
+    verifier: VerifierConfig = field(default_factory=registration_verifier)
     anchor: Literal["head", "current"] = "head"
     other_start: bool = True
     overlap: bool = False
@@ -145,7 +146,7 @@ class PipelineConfig:
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
         base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None,
-                    anchor="head", other_start=False)
+                    anchor="head", other_start=False, verifier=VerifierConfig())
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":

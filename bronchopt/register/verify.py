@@ -12,7 +12,10 @@ paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 - `shading`: the brightness a point light at the tip must produce, `cos(incidence) / (r^2 + eps^2)`
   times the lens's vignetting (the light model of the training look, `render/appearance.py`),
   against the frame's linearised grey level, with the same scale-invariant robust log loss (the
-  unknown albedo and exposure become a per-image offset in log).
+  unknown albedo and exposure become a per-image offset in log). It needs no depth estimate, so it
+  sees what a poor estimate hides (roll in a round airway, the branch beyond a carina). On in the
+  registration methods (`registration_verifier`, weight `REGISTRATION_SHADING`); rendered from the
+  depth term's own cast. The evidence gates judge the depth fit alone (`Verifier.depth_fit`).
 
 Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
 always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
@@ -54,7 +57,8 @@ class VerifierConfig:
     prior_trans: float = 0.0
     """weight (per mm^2) of the tracker prior on the camera centre (0: off)."""
     shading: float = 0.0
-    """weight of the shading-consistency term (0: off)."""
+    """weight of the shading-consistency term (0: off; the registration methods use
+    `REGISTRATION_SHADING`, `registration_verifier`)."""
     gamma: float = AppearanceConfig().gamma
     """display gamma of the frames (the shading term linearises the image with it)."""
     shading_falloff_mm: float = AppearanceConfig().falloff_epsilon_mm
@@ -123,6 +127,19 @@ class VerifierConfig:
         if self.case_gate_views < 1 or not 0.0 <= self.case_gate_quantile <= 1.0:
             raise ValueError("case_gate_views must be >= 1 and case_gate_quantile in [0, 1]")
         check_literals(self)
+
+
+REGISTRATION_SHADING = 0.3
+"""The shading weight of the registration methods' verifier (`registration_verifier`: `bronchopt`, its
+Table-3 rows and `diffrend-best`). Chosen on phantoms in session 16 (BENCHMARKS.md "Session 16"); the
+oracle (whose true depth measures the search) and the tracking refiner (whose cells were chosen
+without it) keep `VerifierConfig`'s 0."""
+
+
+def registration_verifier(**changes) -> VerifierConfig:
+    """The verifier of the single-frame registration methods: `VerifierConfig` with the shading term
+    at `REGISTRATION_SHADING`, and `changes`."""
+    return VerifierConfig(**{"shading": REGISTRATION_SHADING, **changes})
 
 
 @dataclass(frozen=True)
