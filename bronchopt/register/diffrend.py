@@ -38,7 +38,7 @@ from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.gate import calibration_views, case_threshold, true_pose_scores
 from bronchopt.register.hypotheses import HypothesisConfig, Hypotheses
 from bronchopt.register.refiner import RefineResult, Refiner, RefinerConfig
-from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
+from bronchopt.register.verify import Evidence, Verifier, VerifierConfig, registration_verifier
 from bronchopt.render.diff import DepthRenderer
 from bronchopt.render.raycast import Raycaster
 
@@ -279,7 +279,8 @@ class DiffRendMethod:
 
 VARIANTS: dict[str, dict] = {
     "diffrend": dict(config=RefinerConfig.paper(), depth="estimate"),
-    "diffrend-best": dict(config=RefinerConfig.search(), depth="estimate", hypotheses=HypothesisConfig()),
+    "diffrend-best": dict(config=RefinerConfig.search(), depth="estimate", hypotheses=HypothesisConfig(),
+                          verifier=registration_verifier()),
     "diffrend-oracle": dict(config=RefinerConfig.search(contrast_fit=0.0), depth="oracle", hypotheses=HypothesisConfig()),
 }
 """The DiffRend methods (see the module docstring): name -> `DiffRendMethod` arguments."""
