@@ -3,7 +3,12 @@ ungated run per set (BENCHMARKS.md "Session 15: an evidence gate scaled to the c
 
     .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt \
         --pool default=out/s15/sel/SET/ung:SET,SET... [--pool rand=...] [--output FILE]
-    .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt --case-scores out/ct/DATASET ...
+    .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt --key fit --absolute-only \
+        --pool default=out/s16/sel/SET/bsu:SET,SET...
+
+`--key fit` (session 16): the gates judge the depth fit of the ungated pose (`Verifier.depth_fit`,
+re-scored here from the results' `poses/<case>.txt` with the method's own verifier and estimator),
+not the `score` column, which with the shading term on is the sum the candidates were ranked by.
 
 With one round and one final decision, a gated run's pose is the ungated run's where that pose's
 verifier score (the `score` column of `pairs.csv`) is at most the gate, and `T_init` elsewhere. So
@@ -35,16 +40,21 @@ ABSOLUTE = (0.005, 0.0075, 0.01, 0.015, 0.02)
 FACTORS = (1.0, 1.5, 2.0)
 
 
-def method_for(name: str, factor: float = 1.0):
+def method_for(name: str, factor: float | None = 1.0):
     """The shipped `bronchopt` or `diffrend-best` with the case's gate at `factor` (the verifier and
-    depth source the calibration uses)."""
-    if name == "bronchopt":
-        from bronchopt.register.pipeline import VARIANTS, shipped_pipeline
+    depth source the calibration uses; None: the shipped verifier as it is)."""
+    from dataclasses import replace
 
-        return shipped_pipeline(**VARIANTS["bronchopt"], verifier=VerifierConfig(case_gate=factor))
+    if name == "bronchopt":
+        from bronchopt.register.pipeline import VARIANTS, PipelineConfig, shipped_pipeline
+
+        shipped = PipelineConfig().verifier
+        return shipped_pipeline(**VARIANTS["bronchopt"], verifier=replace(shipped, case_gate=factor))
     from bronchopt.register.diffrend import VARIANTS, DiffRendMethod
 
-    return DiffRendMethod(**VARIANTS["diffrend-best"], verifier=VerifierConfig(case_gate=factor))
+    args = dict(VARIANTS["diffrend-best"])
+    shipped = args.pop("verifier", VerifierConfig())
+    return DiffRendMethod(**args, verifier=replace(shipped, case_gate=factor))
 
 
 def case_q90(method_name: str, datasets: list[Path]) -> dict[str, tuple[float, int]]:
@@ -70,22 +80,46 @@ def case_q90(method_name: str, datasets: list[Path]) -> dict[str, tuple[float, i
 
 
 def rows_of(res_dir: Path, q90: dict) -> list[dict]:
-    """The ungated rows of one set, each with its case's Q90."""
+    """The ungated rows of one set, each with its case's Q90 (NaN when not calibrated)."""
     with open(res_dir / "pairs.csv") as f:
         rows = list(csv.DictReader(f))
     for r in rows:
-        r["q90"] = q90[r["case"]][0]
+        r["q90"] = q90.get(r["case"], (float("nan"), 0))[0]
     return rows
 
 
-def outcome(rows: list[dict], gate) -> dict[str, np.ndarray]:
-    """Per row: final errors under `gate(row) -> threshold` (the ungated pose where its score is at
-    most the threshold, `T_init` elsewhere)."""
+def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
+    """Each row's `fit`: the depth fit (`Verifier.depth_fit`) of the pose the run wrote for its pair
+    (`poses/<case>.txt`), with the method's own verifier and depth estimate of the frame."""
+    import torch
+
+    from bronchopt.geometry.tum import read_tum
+    from bronchopt.register.base import Frame
+
+    ds = load_dataset(dataset)
+    pairs = {(p.case, p.pair_id): p for p in ds.pairs()}
+    poses = {}
+    for name in ds.cases:
+        ids, T = read_tum(res_dir / "poses" / f"{name}.txt")
+        poses[name] = {int(i): T[k].numpy() for k, i in enumerate(ids)}
+    for r in rows:
+        pair = pairs[(r["case"], int(r["pair_id"]))]
+        case = ds.cases[pair.case]
+        parts, _ = method.parts_for(case.anatomy())
+        frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
+        with torch.inference_mode():
+            evidence = parts.verifier.evidence(method.depth(frame, case.camera), pair.T_init, frame)
+        r["fit"] = parts.verifier.depth_fit(poses[pair.case][pair.pair_id], evidence, case.camera)
+
+
+def outcome(rows: list[dict], gate, key: str = "score") -> dict[str, np.ndarray]:
+    """Per row: final errors under `gate(row) -> threshold` (the ungated pose where its `key`, the
+    score or the depth fit, is at most the threshold, `T_init` elsewhere)."""
     t = np.array([float(r["trans_err_mm"]) for r in rows])
     a = np.array([float(r["rot_err_rad"]) for r in rows])
     t0 = np.array([float(r["init_trans_err_mm"]) for r in rows])
     a0 = np.array([float(r["init_rot_err_rad"]) for r in rows])
-    s = np.array([float(r["score"]) for r in rows])
+    s = np.array([float(r[key]) for r in rows])
     th = np.array([gate(r) for r in rows])
     move = np.isfinite(s) & (s <= th)
     t, a = np.where(move, t, t0), np.where(move, a, a0)
@@ -106,6 +140,9 @@ def main() -> None:
                         help="NAME=RESULTS_PATTERN:SET,SET,...  (RESULTS_PATTERN with SET in it; datasets out/ct/SET)")
     parser.add_argument("--data", type=Path, default=REPO / "out" / "ct")
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--key", choices=("score", "fit"), default="score",
+                        help="what the gate judges: the score column, or the depth fit re-scored from the poses")
+    parser.add_argument("--absolute-only", action="store_true", help="only the absolute gates (no case calibration)")
     args = parser.parse_args()
     pools = {}
     for spec in args.pool:
@@ -113,14 +150,22 @@ def main() -> None:
         pattern, sets = rest.rsplit(":", 1)
         pools[name] = [(s, Path(pattern.replace("SET", s)), args.data / s) for s in sets.split(",")]
     datasets = sorted({d for pool in pools.values() for _, _, d in pool})
-    print(f"calibrating the cases of {len(datasets)} sets ({args.method})", flush=True)
-    q90 = case_q90(args.method, datasets)
+    q90 = {}
+    if not args.absolute_only:
+        print(f"calibrating the cases of {len(datasets)} sets ({args.method})", flush=True)
+        q90 = case_q90(args.method, datasets)
     gates = [(f"absolute {t:g}" + (" (shipped)" if t == 0.005 else ""), lambda r, t=t: t) for t in ABSOLUTE]
-    gates += [(f"case max(0.005, {m:g} Q90)", lambda r, m=m: max(0.005, m * r["q90"])) for m in FACTORS]
-    lines = [f"# bench_case_gate.py --method {args.method}", *machine_lines(), ""]
+    if not args.absolute_only:
+        gates += [(f"case max(0.005, {m:g} Q90)", lambda r, m=m: max(0.005, m * r["q90"])) for m in FACTORS]
+    lines = [f"# bench_case_gate.py --method {args.method} --key {args.key}", *machine_lines(), ""]
     lines += [f"case {k}: Q90 {q:.5f} ({n} views)" for k, (q, n) in sorted(q90.items())]
     for name, pool in pools.items():
         rows_by_set = {s: rows_of(res, q90) for s, res, _ in pool}
+        if args.key == "fit":
+            method = method_for(args.method, None)
+            for s, res, data in pool:
+                add_fits(rows_by_set[s], res, data, method)
+                print(f"  {s}: fits done", flush=True)
         groups = {}
         for s, rows in rows_by_set.items():
             groups.setdefault(s.split("_")[0], []).extend(rows)
@@ -129,9 +174,9 @@ def main() -> None:
                   "", "| gate | group | trans mm / rot rad | worse % (worst level) | precise % | kept T_init % |",
                   "|---|---|---|---|---|---|"]
         for label, gate in gates:
-            lines.append(f"| {label} | all | {cells(outcome(everything, gate))} |")
+            lines.append(f"| {label} | all | {cells(outcome(everything, gate, args.key))} |")
             for g, rows in sorted(groups.items()):
-                lines.append(f"| | {g} | {cells(outcome(rows, gate))} |")
+                lines.append(f"| | {g} | {cells(outcome(rows, gate, args.key))} |")
     text = "\n".join(lines)
     print(text)
     if args.output:
