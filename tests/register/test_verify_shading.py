@@ -109,3 +109,18 @@ def test_the_evidence_gate_judges_the_depth_fit_alone(small_case, renderer, came
 def test_bad_shading_settings_are_refused(bad):
     with pytest.raises(ValueError):
         VerifierConfig(**bad)
+
+
+def test_the_registration_methods_weigh_the_shading_and_the_oracle_and_tracker_do_not():
+    from bronchopt.register.diffrend import variant
+    from bronchopt.register.pipeline import PipelineConfig
+    from bronchopt.register.tracking import track_refiner
+    from bronchopt.register.verify import REGISTRATION_SHADING
+
+    assert REGISTRATION_SHADING > 0
+    assert PipelineConfig().verifier.shading == REGISTRATION_SHADING
+    assert variant("diffrend-best").verifier.shading == REGISTRATION_SHADING
+    # the true depth measures the search; the paper's loop and the tracking cells were set without it
+    assert variant("diffrend-oracle").verifier.shading == 0.0
+    assert PipelineConfig.paper().verifier.shading == 0.0
+    assert track_refiner().verifier.shading == 0.0
