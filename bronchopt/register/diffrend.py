@@ -142,14 +142,15 @@ class CaseParts:
     def starts(self, evidence: Evidence, camera: Camera) -> tuple[np.ndarray | None, float]:
         """The hypotheses near `evidence.T_init` that join the refiner's starts (`(K, 4, 4)`, None
         when off or none near): all scored at the coarse size in one batch, the best that differ kept;
-        and the median of those finite scores, the frame's own score scale (NaN when none)."""
+        and the median of their finite depth fits, the frame's own scale for the relative gate (NaN
+        when none)."""
         if self.hypotheses is None:
             return None, float("nan")
         C = self.hypotheses.candidates(evidence.T_init)
         if len(C) == 0:
             return None, float("nan")
-        scores = self.verifier.score(C, evidence, camera, size=self.hypotheses.config.coarse_size)
-        finite = scores[np.isfinite(scores)]
+        scores, fits = self.verifier.score_and_fit(C, evidence, camera, size=self.hypotheses.config.coarse_size)
+        finite = fits[np.isfinite(fits)]
         scale = float(np.median(finite)) if len(finite) else float("nan")
         kept = self.hypotheses.select(C, scores)
         return (kept if len(kept) else None), scale

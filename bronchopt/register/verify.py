@@ -20,9 +20,9 @@ paid on phantoms (`benchmarks/bench_verify.py`, BENCHMARKS.md):
 Every registration method decides with `Verifier.decide`: the candidates (the tracked pose `T_init`
 always first, then refiner results, hypotheses, pose-head steps...) are scored in one batch; the best
 replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence
-(`has_evidence`: not blank, black or saturated), the best score is at most `max_score` (the evidence
-gate: when the frame's depth fits no candidate well, the depth estimate is unreliable and the score's
-ranking is no evidence), and it scores at least `min_gain` below the incumbent. A candidate beyond the
+(`has_evidence`: not blank, black or saturated), the best candidate's depth fit (its score without
+the added terms) is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
+well, the depth estimate is unreliable and the score's ranking is no evidence), and it scores at least `min_gain` below the incumbent. A candidate beyond the
 refiner's trust region around `T_init` (the tracker's worst error, `refiner.TRACKER_BOUND_MM` and
 `_RAD` in the registration methods) scores `inf`, whoever proposed it. Its confidence is
 `1 - exp(-gain / noise)` (0 when `T_init` is kept): how much better than `T_init` the result scores
@@ -70,15 +70,15 @@ class VerifierConfig:
     min_gain: float = 0.0
     """a candidate replaces `T_init` only if it scores at least this much lower (score units)."""
     max_score: float = 0.005
-    """the evidence gate: the best candidate replaces the incumbent only if it scores at most this
-    (score units); a frame whose depth fits no candidate better carries no evidence (inf: off).
+    """the evidence gate: the best candidate replaces the incumbent only if its depth fit
+    (`Verifier.depth_fit`: its score without the added terms) is at most this; a frame whose depth fits no candidate better carries no evidence (inf: off).
     Chosen on phantoms only (`benchmarks/bench_gate.py`, BENCHMARKS.md "Evidence gate"): deep phantoms
     206-207, `make-dataset --mode benchmark --seed 0`, default and randomised looks, diffrend-best; the
     plateau 0.004-0.005 cut the share made worse from 49 % to 0.8 % (randomised) and 8.3 % to 5.8 %
     (default) for 1.6 / 2.5 points of the precise share; confirmed on `--seed 1` (57 -> 4.2 %, 8.3 -> 4.2 %)."""
     relative_gate: float | None = None
-    """the evidence gate relative to the frame: the best candidate replaces the incumbent only if it
-    scores at most this share of the frame's own score scale (the median coarse score of the
+    """the evidence gate relative to the frame: the best candidate replaces the incumbent only if its
+    depth fit is at most this share of the frame's own scale (the median coarse depth fit of the
     hypotheses near `T_init`, `CaseParts.starts`; decisions without one skip this gate). None: off.
     Unlike `max_score` it does not depend on the depth network's or the anatomy's score scale
     (BENCHMARKS.md "Session 3: an evidence gate relative to the frame")."""
@@ -227,6 +227,14 @@ class Verifier:
         """(B,) float64 scores of `poses (B, 4, 4)` (or (4, 4)) T_world_cam for a frame of `camera`;
         lower is better, +inf where not finite. `size`: render width other than the verifier's own
         (the coarse scoring of hypotheses; decisions always use the verifier's size)."""
+        return self.score_and_fit(poses, evidence, camera, size)[0]
+
+    def score_and_fit(self, poses: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera,
+                      size: int | None = None, terms: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """`(score, fit)`, each (B,) float64, of `poses (B, 4, 4)` from one render: the score (as
+        `score`) and its depth part, the refiner's loss without the tracker prior or the shading, which
+        the evidence gates judge. Both +inf where not finite or beyond the trust region. Equal when the
+        verifier adds no term. `terms=False`: the added terms are not computed (the score is the fit)."""
         # no score ever needs autograd: inference mode, some 5 % faster than no_grad alone in the
         # many small operations of a render-and-compare
         with torch.inference_mode():
@@ -234,27 +242,22 @@ class Verifier:
             T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
             level = self._level(evidence, camera, self.size if size is None else size)
             objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
-            shading = self.config.shading > 0 and evidence.rgb is not None
+            shading = terms and self.config.shading > 0 and evidence.rgb is not None
             result = objective.evaluate(T, keep_render=shading)
-            cost = result.cost
+            prior = objective.prior(T)
+            fit = result.cost - prior  # inf stays inf: the prior is finite
+            cost = result.cost if terms else fit
             if shading:  # from the same cast as the depth
                 cost = cost + self.config.shading * self._shading(T, result.render, evidence, level)
-            ok = torch.isfinite(cost) & objective.in_trust_region(T)
-            return torch.where(ok, cost, torch.full_like(cost, np.inf)).numpy()
+            ok = objective.in_trust_region(T)
+            inf = torch.full_like(cost, np.inf)
+            return (torch.where(ok & torch.isfinite(cost), cost, inf).numpy(),
+                    torch.where(ok & torch.isfinite(fit), fit, inf).numpy())
 
     def depth_fit(self, pose: np.ndarray, evidence: Evidence, camera: Camera) -> float:
-        """The depth part of `pose (4, 4)`'s score: the refiner's loss at the verifier's size, without
-        the extra terms (the evidence gates judge it: how well the frame's depth fits the best
-        candidate). It is the score itself when the verifier adds no term."""
-        if not self._extra_terms:
-            return float(self.score(pose, evidence, camera)[0])
-        with torch.inference_mode():
-            T = torch.from_numpy(np.array(pose, dtype=np.float64)).reshape(1, 4, 4)
-            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-            objective = Objective(self.scene, self._objective_config, self._level(evidence, camera, self.size),
-                                  T_init, prior_on=False)
-            cost = objective.cost(T)
-            return float(cost[0]) if bool(torch.isfinite(cost[0])) else np.inf
+        """The depth part of `pose (4, 4)`'s score (`score_and_fit`): how well the frame's depth fits
+        it, what the evidence gates judge. It is the score itself when the verifier adds no term."""
+        return float(self.score_and_fit(pose, evidence, camera, terms=False)[1][0])
 
     @property
     def _extra_terms(self) -> bool:
