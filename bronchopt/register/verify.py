@@ -22,7 +22,9 @@ always first, then refiner results, hypotheses, pose-head steps...) are scored i
 replaces the incumbent (`T_init`, or a loop's current pose) only if the frame has evidence
 (`has_evidence`: not blank, black or saturated), the best candidate's depth fit (its score without
 the added terms) is at most `max_score` (the evidence gate: when the frame's depth fits no candidate
-well, the depth estimate is unreliable and the score's ranking is no evidence), and it scores at least `min_gain` below the incumbent. A candidate beyond the
+well, the depth estimate is unreliable and the score's ranking is no evidence; with `look_max_score`,
+a frame whose brightness is what the training look's light produces at that pose takes a looser
+gate), and it scores at least `min_gain` below the incumbent. A candidate beyond the
 refiner's trust region around `T_init` (the tracker's worst error, `refiner.TRACKER_BOUND_MM` and
 `_RAD` in the registration methods) scores `inf`, whoever proposed it. Its confidence is
 `1 - exp(-gain / noise)` (0 when `T_init` is kept): how much better than `T_init` the result scores
@@ -76,6 +78,14 @@ class VerifierConfig:
     206-207, `make-dataset --mode benchmark --seed 0`, default and randomised looks, diffrend-best; the
     plateau 0.004-0.005 cut the share made worse from 49 % to 0.8 % (randomised) and 8.3 % to 5.8 %
     (default) for 1.6 / 2.5 points of the precise share; confirmed on `--seed 1` (57 -> 4.2 %, 8.3 -> 4.2 %)."""
+    look_max_score: float | None = None
+    """the looser evidence gate of a frame that looks like the training look: the best candidate may
+    also replace the incumbent when its depth fit is at most this and its shading term (unweighted,
+    whatever `shading`'s weight) is at most `look_max_shading`, i.e. the frame's brightness is what
+    the training look's light produces at that pose. None: off (frames without RGB never take it).
+    `bronchopt` uses 0.01 (`PipelineConfig.verifier`; BENCHMARKS.md "Session 17")."""
+    look_max_shading: float = 0.03
+    """the shading term (`Verifier.gate_terms`) up to which a frame takes `look_max_score`."""
     relative_gate: float | None = None
     """the evidence gate relative to the frame: the best candidate replaces the incumbent only if its
     depth fit is at most this share of the frame's own scale (the median coarse depth fit of the
@@ -122,6 +132,8 @@ class VerifierConfig:
             raise ValueError("relative_gate must be > 0 (None: off)")
         if not self.max_score > 0:
             raise ValueError("max_score must be > 0 (inf: off)")
+        if self.look_max_score is not None and not (self.look_max_score > 0 and self.look_max_shading >= 0):
+            raise ValueError("look_max_score must be > 0 (None: off) and look_max_shading >= 0")
         if self.case_gate is not None and not self.case_gate > 0:
             raise ValueError("case_gate must be > 0 (None: off)")
         if self.case_gate_views < 1 or not 0.0 <= self.case_gate_quantile <= 1.0:
@@ -254,6 +266,22 @@ class Verifier:
             return (torch.where(ok & torch.isfinite(cost), cost, inf).numpy(),
                     torch.where(ok & torch.isfinite(fit), fit, inf).numpy())
 
+    def gate_terms(self, pose: np.ndarray, evidence: Evidence, camera: Camera) -> tuple[float, float]:
+        """`(depth fit, shading term)` of `pose (4, 4)` at the verifier's size, from one render: what
+        the evidence gates judge. The shading term is unweighted and computed whatever `shading`'s
+        weight; +inf for a frame without RGB, and both +inf where not finite or beyond the trust region."""
+        with torch.inference_mode():
+            T = torch.from_numpy(np.array(pose, dtype=np.float64)).reshape(1, 4, 4)
+            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
+            level = self._level(evidence, camera, self.size)
+            objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
+            result = objective.evaluate(T, keep_render=evidence.rgb is not None)
+            fit = float((result.cost - objective.prior(T))[0])
+            term = float(self._shading(T, result.render, evidence, level)[0]) if evidence.rgb is not None else np.inf
+            if not (bool(objective.in_trust_region(T)[0]) and np.isfinite(fit)):
+                return np.inf, np.inf
+            return fit, (term if np.isfinite(term) else np.inf)
+
     def depth_fit(self, pose: np.ndarray, evidence: Evidence, camera: Camera) -> float:
         """The depth part of `pose (4, 4)`'s score (`score_and_fit`): how well the frame's depth fits
         it, what the evidence gates judge. It is the score itself when the verifier adds no term."""
@@ -343,9 +371,17 @@ class Verifier:
         if not np.isfinite(scores[0]):
             gain = np.inf if np.isfinite(scores[best]) else 0.0
         relative = self.config.relative_gate is not None and np.isfinite(scale)
+        if best == 0 or gain < self.config.min_gain:
+            return Decision(0, C[0].copy(), scores, 0.0)
         # the gates judge the depth's fit alone (the score itself when no term is added)
-        fit = scores[best] if not self._extra_terms or best == 0 else self.depth_fit(C[best], evidence, camera)
-        if (best == 0 or gain < self.config.min_gain or not fit <= self.max_score
+        if self.config.look_max_score is not None:
+            fit, term = self.gate_terms(C[best], evidence, camera)
+        else:
+            fit = scores[best] if not self._extra_terms else self.depth_fit(C[best], evidence, camera)
+            term = np.inf
+        looks_trained = (self.config.look_max_score is not None and fit <= self.config.look_max_score
+                         and term <= self.config.look_max_shading)
+        if ((not fit <= self.max_score and not looks_trained)
                 or (relative and not fit <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
