@@ -4,11 +4,15 @@ ungated run per set (BENCHMARKS.md "Session 15: an evidence gate scaled to the c
     .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt \
         --pool default=out/s15/sel/SET/ung:SET,SET... [--pool rand=...] [--output FILE]
     .venv/bin/python benchmarks/bench_case_gate.py --method bronchopt --key fit --absolute-only \
-        --pool default=out/s16/sel/SET/bsu:SET,SET...
+        --pool default=out/s16/sel/SET/bsu:SET,SET... [--look-gate 0.01:0.03]
 
 `--key fit` (session 16): the gates judge the depth fit of the ungated pose (`Verifier.depth_fit`,
 re-scored here from the results' `poses/<case>.txt` with the method's own verifier and estimator),
 not the `score` column, which with the shading term on is the sum the candidates were ranked by.
+It also re-scores each pose's shading term (`Verifier.gate_terms`), so that `--look-gate LOOSE:SMAX`
+(session 17) can simulate the gate that knows the look (`VerifierConfig.look_max_score`,
+`look_max_shading`): a pair moves where its fit is at most 0.005, or at most LOOSE with a shading term
+of at most SMAX.
 
 With one round and one final decision, a gated run's pose is the ungated run's where that pose's
 verifier score (the `score` column of `pairs.csv`) is at most the gate, and `T_init` elsewhere. So
@@ -89,8 +93,9 @@ def rows_of(res_dir: Path, q90: dict) -> list[dict]:
 
 
 def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
-    """Each row's `fit`: the depth fit (`Verifier.depth_fit`) of the pose the run wrote for its pair
-    (`poses/<case>.txt`), with the method's own verifier and depth estimate of the frame."""
+    """Each row's `fit` and `shading`: the depth fit and the unweighted shading term
+    (`Verifier.gate_terms`) of the pose the run wrote for its pair (`poses/<case>.txt`), with the
+    method's own verifier and depth estimate of the frame."""
     import torch
 
     from bronchopt.geometry.tum import read_tum
@@ -109,7 +114,7 @@ def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
         frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
         with torch.inference_mode():
             evidence = parts.verifier.evidence(method.depth(frame, case.camera), pair.T_init, frame)
-        r["fit"] = parts.verifier.depth_fit(poses[pair.case][pair.pair_id], evidence, case.camera)
+        r["fit"], r["shading"] = parts.verifier.gate_terms(poses[pair.case][pair.pair_id], evidence, case.camera)
 
 
 def outcome(rows: list[dict], gate, key: str = "score") -> dict[str, np.ndarray]:
@@ -143,6 +148,9 @@ def main() -> None:
     parser.add_argument("--key", choices=("score", "fit"), default="score",
                         help="what the gate judges: the score column, or the depth fit re-scored from the poses")
     parser.add_argument("--absolute-only", action="store_true", help="only the absolute gates (no case calibration)")
+    parser.add_argument("--look-gate", action="append", default=[], metavar="LOOSE:SMAX",
+                        help="also the gate that knows the look (needs --key fit): fit <= 0.005, or <= LOOSE "
+                             "where the shading term is <= SMAX")
     args = parser.parse_args()
     pools = {}
     for spec in args.pool:
@@ -155,6 +163,12 @@ def main() -> None:
         print(f"calibrating the cases of {len(datasets)} sets ({args.method})", flush=True)
         q90 = case_q90(args.method, datasets)
     gates = [(f"absolute {t:g}" + (" (shipped)" if t == 0.005 else ""), lambda r, t=t: t) for t in ABSOLUTE]
+    for spec in args.look_gate:
+        if args.key != "fit":
+            parser.error("--look-gate needs --key fit")
+        loose, smax = (float(x) for x in spec.split(":"))
+        gates.append((f"look {loose:g} where shading <= {smax:g}",
+                      lambda r, loose=loose, smax=smax: loose if r["shading"] <= smax else 0.005))
     if not args.absolute_only:
         gates += [(f"case max(0.005, {m:g} Q90)", lambda r, m=m: max(0.005, m * r["q90"])) for m in FACTORS]
     lines = [f"# bench_case_gate.py --method {args.method} --key {args.key}", *machine_lines(), ""]
