@@ -54,6 +54,13 @@ class VerifierConfig:
 
     size: int | None = None
     """width (px) the candidates are rendered at; None: the refiner's finest level."""
+    screen_size: int | None = None
+    """width (px) of a first, coarse scoring of a decision's many candidates: when more than
+    `screen_keep` still need a score, they are scored at this width first, and only the best
+    `screen_keep` at the verifier's own size (the others lose); the incumbent is always scored at
+    full size. None: every candidate at full size."""
+    screen_keep: int = 8
+    """the candidates a coarse screen keeps for the full-size score."""
     prior_rot: float = 0.0
     """weight (per rad^2) of the tracker prior on the rotation, as in `RefinerConfig.prior_rot` (0: off)."""
     prior_trans: float = 0.0
@@ -124,6 +131,8 @@ class VerifierConfig:
     def __post_init__(self) -> None:
         if self.size is not None and self.size < 8:
             raise ValueError("size must be >= 8 px")
+        if (self.screen_size is not None and self.screen_size < 8) or self.screen_keep < 1:
+            raise ValueError("screen_size must be >= 8 px (None: off) and screen_keep >= 1")
         if min(self.prior_rot, self.prior_trans, self.shading, self.min_gain) < 0 or self.noise <= 0:
             raise ValueError("the weights and min_gain must be >= 0 and noise > 0")
         if not (self.shading_falloff_mm >= 0 and 0.0 <= self.shading_vignetting <= 1.0 and self.gamma > 0):
@@ -356,13 +365,12 @@ class Verifier:
         C = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
         if not self.has_evidence(evidence):
             return Decision(0, C[0].copy(), np.full(len(C), np.nan), 0.0)
-        if known is None:
-            scores = self.score(C, evidence, camera)
-        else:
-            scores = np.array(known, dtype=np.float64).reshape(len(C))
-            todo = np.isnan(scores)
-            if todo.any():
-                scores[todo] = self.score(C[todo], evidence, camera)
+        scores = np.full(len(C), np.nan) if known is None else np.array(known, dtype=np.float64).reshape(len(C))
+        self._screen(C, scores, evidence, camera)
+        todo = np.isnan(scores)
+        if todo.any():
+            scores[todo] = self.score(C[todo], evidence, camera)
+        if known is not None:
             # known scores come from elsewhere (the refiner's losses, anchored at its own start):
             # the tracker's bound around T_init holds for them too
             scores[~self.in_region(C, evidence.T_init)] = np.inf
@@ -385,6 +393,18 @@ class Verifier:
                 or (relative and not fit <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
+
+    def _screen(self, C: np.ndarray, scores: np.ndarray, evidence: Evidence, camera: Camera) -> None:
+        """With `screen_size`: of the candidates `C (N, 4, 4)` whose `scores (N,)` are still NaN, all
+        but the incumbent (index 0) are scored at the screen's width, and all but the best
+        `screen_keep` of them set to +inf, in place (the rest stay NaN, to be scored at full size)."""
+        cfg = self.config
+        todo = np.flatnonzero(np.isnan(scores))
+        todo = todo[todo != 0]
+        if cfg.screen_size is None or len(todo) <= cfg.screen_keep:
+            return
+        coarse = self.score(C[todo], evidence, camera, size=cfg.screen_size)
+        scores[todo[np.argsort(coarse, kind="stable")[cfg.screen_keep:]]] = np.inf
 
     def _shading(self, T: torch.Tensor, render, evidence: Evidence, level) -> torch.Tensor:
         """(B,) robust scale-invariant log difference between the predicted irradiance
