@@ -19,7 +19,8 @@
     (`bronchopt+overlap`: the pipeline with `PipelineConfig.overlap`, a second thread for the depth
     estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`;
     `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`;
-    `+stepsN`: `PipelineConfig.pose_steps`; `+shadingW`: the verifier's shading weight);
+    `+stepsN`: `PipelineConfig.pose_steps`; `+shadingW`: the verifier's shading weight; `+screenS_K`:
+    its coarse screen, `screen_size` S and `screen_keep` K, `+screen0` off);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -249,12 +250,19 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                     method.verifier = replace(method.verifier, shading=w)
                 else:
                     method.config = replace(method.config, verifier=replace(method.config.verifier, shading=w))
+            elif extra.startswith("screen"):  # the verifier's coarse screen, e.g. +screen24_8 (+screen0: off)
+                size, _, keep = extra[6:].partition("_")
+                changes = dict(screen_size=int(size) or None, **({"screen_keep": int(keep)} if keep else {}))
+                if hasattr(method, "verifier"):
+                    method.verifier = replace(method.verifier, **changes)
+                else:
+                    method.config = replace(method.config, verifier=replace(method.config.verifier, **changes))
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
             else:
                 raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
-                                 "+keepN, +stepsN, +shadingW)")
+                                 "+keepN, +stepsN, +shadingW, +screenS_K)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]
