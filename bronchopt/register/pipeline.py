@@ -91,6 +91,21 @@ def pipeline_refiner(**overrides) -> RefinerConfig:
     return RefinerConfig.search(**{"keep_starts": 2, **overrides})
 
 
+LOOK_MAX_SCORE = 0.01
+"""`bronchopt`'s looser evidence gate for frames whose brightness fits the training look's light
+(`VerifierConfig.look_max_score`, with the default `look_max_shading` 0.03). Judged on fresh phantom
+sets (BENCHMARKS.md "Session 17"): on 1,920 training-look pairs it took `bronchopt` from 0.431 mm /
+0.0823 rad / 0.26 % made worse to 0.336 / 0.0732 / 0.31 % (5.3 -> 1.6 % kept at `T_init`); on 720
+randomised-look pairs, where the frame's light does not fit, from 2.163 / 0.2770 / 2.36 % to
+2.169 / 0.2758 / 2.78 %."""
+
+
+def pipeline_verifier(**overrides) -> VerifierConfig:
+    """The pipeline's verifier: `registration_verifier()` (the verifier of `diffrend-best`, with the
+    shading term) with the look-aware gate at `LOOK_MAX_SCORE`, and `overrides`."""
+    return registration_verifier(**{"look_max_score": LOOK_MAX_SCORE, **overrides})
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """The nested loop's settings.
@@ -105,8 +120,8 @@ class PipelineConfig:
         refiner: the refiner's settings (j = its steps); default `pipeline_refiner()`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
-        verifier: the verifier's settings (default `registration_verifier()`: with the shading term; the
-            paper's loop keeps `VerifierConfig()`, without it).
+        verifier: the verifier's settings (default `pipeline_verifier()`: with the shading term and the
+            look-aware gate; the paper's loop keeps `VerifierConfig()`, without either).
         anchor: what the refiner is anchored at each round, i.e. its first start and the pose its
             tracker prior, trust region and rotation starts refer to. `head` (the paper's loop): the
             head's last step. `current`: the round's current pose (`T_init` in the first round, the
@@ -132,7 +147,7 @@ class PipelineConfig:
     refiner: RefinerConfig = field(default_factory=pipeline_refiner)
     depth: Literal["estimate", "oracle"] = "estimate"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
-    verifier: VerifierConfig = field(default_factory=registration_verifier)
+    verifier: VerifierConfig = field(default_factory=pipeline_verifier)
     anchor: Literal["head", "current"] = "head"
     other_start: bool = True
     overlap: bool = False

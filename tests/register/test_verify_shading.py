@@ -124,3 +124,16 @@ def test_the_registration_methods_weigh_the_shading_and_the_oracle_and_tracker_d
     assert variant("diffrend-oracle").verifier.shading == 0.0
     assert PipelineConfig.paper().verifier.shading == 0.0
     assert track_refiner().verifier.shading == 0.0
+
+
+def test_only_bronchopt_takes_the_look_aware_gate():
+    from bronchopt.register.diffrend import variant
+    from bronchopt.register.pipeline import LOOK_MAX_SCORE, PipelineConfig, pipeline_verifier
+    from bronchopt.register.tracking import track_refiner
+
+    assert PipelineConfig().verifier.look_max_score == LOOK_MAX_SCORE == 0.01
+    assert PipelineConfig().verifier == pipeline_verifier()
+    assert PipelineConfig().verifier.max_score == VerifierConfig().max_score  # the strict gate stays
+    for other in (variant("diffrend-best").verifier, variant("diffrend-oracle").verifier,
+                  PipelineConfig.paper().verifier, track_refiner().verifier):
+        assert other.look_max_score is None
