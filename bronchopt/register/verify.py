@@ -259,18 +259,13 @@ class Verifier:
         # no score ever needs autograd: inference mode, some 5 % faster than no_grad alone in the
         # many small operations of a render-and-compare
         with torch.inference_mode():
-            T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
-            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-            level = self._level(evidence, camera, self.size if size is None else size)
-            objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
             shading = terms and self.config.shading > 0 and evidence.rgb is not None
-            result = objective.evaluate(T, keep_render=shading)
-            prior = objective.prior(T)
-            fit = result.cost - prior  # inf stays inf: the prior is finite
-            cost = result.cost if terms else fit
+            cost, fit, term, ok = self._render_terms(poses, evidence, camera, self.size if size is None else size,
+                                                     shading)
+            if not terms:
+                cost = fit
             if shading:  # from the same cast as the depth
-                cost = cost + self.config.shading * self._shading(T, result.render, evidence, level)
-            ok = objective.in_trust_region(T)
+                cost = cost + self.config.shading * term
             inf = torch.full_like(cost, np.inf)
             return (torch.where(ok & torch.isfinite(cost), cost, inf).numpy(),
                     torch.where(ok & torch.isfinite(fit), fit, inf).numpy())
@@ -280,16 +275,28 @@ class Verifier:
         the evidence gates judge. The shading term is unweighted and computed whatever `shading`'s
         weight; +inf for a frame without RGB, and both +inf where not finite or beyond the trust region."""
         with torch.inference_mode():
-            T = torch.from_numpy(np.array(pose, dtype=np.float64)).reshape(1, 4, 4)
-            T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
-            level = self._level(evidence, camera, self.size)
-            objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
-            result = objective.evaluate(T, keep_render=evidence.rgb is not None)
-            fit = float((result.cost - objective.prior(T))[0])
-            term = float(self._shading(T, result.render, evidence, level)[0]) if evidence.rgb is not None else np.inf
-            if not (bool(objective.in_trust_region(T)[0]) and np.isfinite(fit)):
-                return np.inf, np.inf
-            return fit, (term if np.isfinite(term) else np.inf)
+            has_rgb = evidence.rgb is not None
+            _, fit_t, term_t, ok = self._render_terms(pose, evidence, camera, self.size, has_rgb)
+            fit = float(fit_t[0])
+            term = float(term_t[0]) if has_rgb else np.inf
+        if not (bool(ok[0]) and np.isfinite(fit)):
+            return np.inf, np.inf
+        return fit, (term if np.isfinite(term) else np.inf)
+
+    def _render_terms(self, poses: np.ndarray | torch.Tensor, evidence: Evidence, camera: Camera, size: int | None,
+                      shading: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """One render of `poses (B, 4, 4)` (or (4, 4)) at width `size`, the terms every score and gate
+        is made of, each (B,): the refiner's loss with the tracker prior, the same without it (the
+        depth fit), the unweighted shading term from the same cast (None unless `shading`), and
+        whether the pose lies in the trust region around `T_init`. Called in inference mode."""
+        T = torch.from_numpy(np.array(poses, dtype=np.float64)).reshape(-1, 4, 4)
+        T_init = torch.from_numpy(np.array(evidence.T_init, dtype=np.float64))
+        level = self._level(evidence, camera, size)
+        objective = Objective(self.scene, self._objective_config, level, T_init, prior_on=True)
+        result = objective.evaluate(T, keep_render=shading)
+        fit = result.cost - objective.prior(T)  # inf stays inf: the prior is finite
+        term = self._shading(T, result.render, evidence, level) if shading else None
+        return result.cost, fit, term, objective.in_trust_region(T)
 
     def depth_fit(self, pose: np.ndarray, evidence: Evidence, camera: Camera) -> float:
         """The depth part of `pose (4, 4)`'s score (`score_and_fit`): how well the frame's depth fits
