@@ -21,7 +21,8 @@ the pose head's steps per round (default: the shipped `pipeline.POSEOPT_STEPS`, 
 head's own 3 before); `BRONCHOPT_REFINER`: JSON `RefinerConfig`
 fields that replace `diffrend-best`'s (`RefinerConfig.search()`'s) and `bronchopt`'s
 (`pipeline.pipeline_refiner()`'s), e.g. `{"contrast_fit": 0.15}`; `BRONCHOPT_PIPELINE`: JSON
-`PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`). Everything else is the shipped
+`PipelineConfig` fields of `bronchopt` (e.g. `{"anchor": "current"}`; `{"polish": {}}`: the polish
+with `PolishConfig`'s defaults, `{"polish": null}`: off). Everything else is the shipped
 `diffrend-best` / `bronchopt` / `track-refiner`.
 """
 
@@ -102,6 +103,10 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")
+    if isinstance(changes.get("polish"), dict):  # session 18: {"polish": {"steps": 6}}
+        from bronchopt.register.polish import PolishConfig
+
+        changes["polish"] = PolishConfig(**changes["polish"])
     if os.environ.get("BRONCHOPT_REFINER"):
         changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
     depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE",

@@ -69,6 +69,7 @@ from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
 from bronchopt.register.hypotheses import HypothesisConfig
+from bronchopt.register.polish import PolishConfig, polish
 from bronchopt.register.refiner import RefinerConfig
 from bronchopt.register.verify import Evidence, VerifierConfig, registration_verifier
 
@@ -139,6 +140,9 @@ class PipelineConfig:
             Embree casts over both threads once they are done (`Raycaster.threaded`): the same numbers,
             lower latency where a second core is free (a live system, one frame at a time). Off by
             default, as `evaluate --workers N` already uses the cores.
+        polish: after the last round, a pose the verifier accepted (not `T_init`) walks downhill on
+            the verifier's own score (`register/polish.py`) before the final decision, whose evidence
+            gates judge the polished pose. None: off.
     """
 
     rounds: int = 1
@@ -151,6 +155,7 @@ class PipelineConfig:
     anchor: Literal["head", "current"] = "head"
     other_start: bool = True
     overlap: bool = False
+    polish: PolishConfig | None = None
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -296,6 +301,11 @@ class BronchOptPipeline:
                 d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known), scale=scale)
             T, s_T = d.pose, d.scores[d.index]
             s_init = d.scores[0] if k == 0 else s_init
+        if cfg.polish is not None and cfg.polish.steps and not np.array_equal(T, T_init):
+            with timer("polish_s"), parts.raycaster.threaded(casts):
+                T, s_T = polish(parts.verifier, T, s_T, evidence, camera, cfg.polish)
+            if not np.array_equal(trajectory[-1], T):
+                trajectory.append(T)
         with timer("verify_s"), parts.raycaster.threaded(casts):
             decision = parts.verifier.decide(np.stack([T_init, T]), evidence, camera, known=np.array([s_init, s_T]),
                                              scale=scale)
