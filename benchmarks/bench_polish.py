@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +113,7 @@ def main() -> None:
     ap.add_argument("--datasets", type=Path, default=Path("out/ct"))
     ap.add_argument("--output", type=Path)
     ap.add_argument("--rows", type=Path, help="also write every pair's row (JSON)")
+    ap.add_argument("--wait", action="store_true", help="wait for each set's run to finish (its summary.json)")
     args = ap.parse_args()
     from dataclasses import asdict
 
@@ -128,6 +130,8 @@ def main() -> None:
         pattern, _, sets = rest.rpartition(":")
         rows = []
         for s in sets.split(","):
+            while args.wait and not (Path(pattern.replace("SET", s)) / "summary.json").is_file():
+                time.sleep(10)
             part = simulate(Path(pattern.replace("SET", s)), args.datasets / s, method, config)
             for r in part:
                 r["set"] = s

@@ -1,0 +1,102 @@
+"""The polish (`register/polish.py`): a pattern search on the verifier's own score that never scores
+higher than its start, and in the pipeline runs only on a pose the verifier accepted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bronchopt.geometry.se3 import rotation_angle, se3_exp, translation_distance
+from bronchopt.register.pipeline import BronchOptPipeline, PipelineConfig
+from bronchopt.register.polish import PolishConfig, polish
+from bronchopt.register.refiner import Refiner
+from bronchopt.register.verify import Evidence, Verifier, registration_verifier
+from tests.register.conftest import centerline_poses, true_depth
+from tests.register.test_diffrend import shading_depth
+from tests.register.test_pipeline import FAST_REFINER, _frames, _oracle_frame, _random, bench  # noqa: F401
+from tests.register.test_verify_shading import _frame
+
+
+@pytest.fixture(scope="module")
+def setting(small_case, renderer, camera):
+    """A training-look frame at a centerline pose, its true depth, and a start 0.06 rad and 0.4 mm off."""
+    T_gt = centerline_poses(small_case, n=1, seed=7)[0]
+    xi = torch.tensor([[0.3, -0.25, 0.1, 0.04, -0.035, 0.03]], dtype=torch.float64)
+    start = T_gt @ se3_exp(xi)[0].numpy()
+    verifier = Verifier(Refiner(renderer, small_case.sdf).scene, config=registration_verifier(max_score=np.inf))
+    evidence = Evidence(true_depth(renderer, T_gt, camera), start, _frame(renderer, T_gt, camera))
+    return T_gt, start, verifier, evidence
+
+
+def _errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    a, b = torch.from_numpy(T)[None], torch.from_numpy(T_gt)[None]
+    return float(translation_distance(a, b)[0]), float(rotation_angle(a[:, :3, :3], b[:, :3, :3])[0])
+
+
+def test_the_polish_scores_lower_within_its_reach_and_turns_toward_the_truth(setting, camera):
+    T_gt, start, verifier, evidence = setting
+    config = PolishConfig()
+    s0 = float(verifier.score(start, evidence, camera)[0])
+    T, s = polish(verifier, start, float("nan"), evidence, camera, config)
+    assert s < s0
+    np.testing.assert_allclose(s, verifier.score(T, evidence, camera)[0], rtol=1e-9)
+    # each step moves by at most one shift and one turn along one axis, and the steps only shrink
+    moved_mm, turned_rad = _errors(T, start)
+    assert moved_mm <= config.steps * config.trans_mm + 1e-9 and turned_rad <= config.steps * config.rot_rad + 1e-9
+    # with the true depth the turn is what the score pins: the rotation error falls (0.061 -> 0.037 rad
+    # here); a local pattern search need not reach the truth's own score, and the shift here it
+    # does not pin (0.40 -> 0.96 mm)
+    assert _errors(T, T_gt)[1] < 0.75 * _errors(start, T_gt)[1]
+
+
+def test_the_polish_with_no_steps_or_at_the_minimum_returns_its_start(setting, camera):
+    T_gt, start, verifier, evidence = setting
+    s0 = float(verifier.score(start, evidence, camera)[0])
+    T, s = polish(verifier, start, s0, evidence, camera, PolishConfig(steps=0))
+    np.testing.assert_array_equal(T, start)
+    assert s == s0
+    # a start no neighbour beats (its given score is below every neighbour's) stays where it is
+    T, s = polish(verifier, start, -1e9, evidence, camera, PolishConfig(steps=3))
+    np.testing.assert_array_equal(T, start)
+
+
+@pytest.mark.parametrize("bad", [dict(steps=-1), dict(rot_rad=0.0), dict(trans_mm=-0.1)])
+def test_bad_polish_settings_are_refused(bad):
+    with pytest.raises(ValueError):
+        PolishConfig(**bad)
+
+
+def test_the_pipeline_does_not_polish_a_kept_T_init(bench):  # noqa: F811
+    """From the true pose with the true depth, every head step scores worse: the loop keeps T_init, and
+    the polish does not run (it would move the pose by a hair)."""
+    enc, head = _random("poseopt", seed=1)
+    with torch.no_grad():
+        head.delta_head.weight.normal_(std=0.5)
+    frame, case, pair = _oracle_frame(bench)
+    T_true = case.poses[pair.frame_id]
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(rounds=1, refine=False, depth="oracle",
+                                                           polish=PolishConfig()))
+    res = pipe.register(frame, case.anatomy(), T_true, case.camera)
+    np.testing.assert_array_equal(res.pose, T_true)
+    assert "polish_s" not in res.timings
+
+
+def test_the_pipeline_polishes_an_accepted_pose_and_its_score_falls(bench):  # noqa: F811
+    enc, head = _random("poseopt", seed=0)
+    verifier = registration_verifier(max_score=np.inf)
+    runs = {}
+    for name, p in (("off", None), ("on", PolishConfig())):
+        pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refiner=FAST_REFINER, verifier=verifier, polish=p),
+                                 estimator=shading_depth)
+        runs[name] = [pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
+                      for frame, case, pair in _frames(bench)]
+    moved = 0
+    for off, on in zip(runs["off"], runs["on"]):
+        if np.array_equal(off.pose, off.trajectory[0]):  # kept T_init: nothing to polish
+            continue
+        moved += 1
+        assert "polish_s" in on.timings
+        assert on.score <= off.score
+        np.testing.assert_array_equal(on.trajectory[-1], on.pose)
+    assert moved > 0
