@@ -20,7 +20,8 @@
     estimate and the hypotheses, i.e. two cores; `+current` / `+head`: `PipelineConfig.anchor`;
     `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`;
     `+stepsN`: `PipelineConfig.pose_steps`; `+shadingW`: the verifier's shading weight; `+screenS_K`:
-    its coarse screen, `screen_size` S and `screen_keep` K, `+screen0` off);
+    its coarse screen, `screen_size` S and `screen_keep` K, `+screen0` off; `+polishN`:
+    `PipelineConfig.polish` with N steps, `+polish0` off);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -257,12 +258,17 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                     method.verifier = replace(method.verifier, **changes)
                 else:
                     method.config = replace(method.config, verifier=replace(method.config.verifier, **changes))
+            elif extra.startswith("polish"):  # `PipelineConfig.polish`'s steps, e.g. +polish0 (off), +polish6
+                from bronchopt.register.polish import PolishConfig
+
+                n = int(extra[6:])
+                method.config = replace(method.config, polish=PolishConfig(steps=n) if n else None)
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
             else:
                 raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
-                                 "+keepN, +stepsN, +shadingW, +screenS_K)")
+                                 "+keepN, +stepsN, +shadingW, +screenS_K, +polishN)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

@@ -142,7 +142,10 @@ class PipelineConfig:
             default, as `evaluate --workers N` already uses the cores.
         polish: after the last round, a pose the verifier accepted (not `T_init`) walks downhill on
             the verifier's own score (`register/polish.py`) before the final decision, whose evidence
-            gates judge the polished pose. None: off.
+            gates judge the polished pose. Part of the refinement stage: it runs only with `refine`
+            (Table 3's rows without the refiner have none), and the paper's loop keeps it off (None).
+            On by default: on 960 fresh phantom pairs it lowered `bronchopt`'s errors from 0.337 mm /
+            0.0724 rad to 0.287 / 0.0591 (BENCHMARKS.md "Session 18").
     """
 
     rounds: int = 1
@@ -155,7 +158,7 @@ class PipelineConfig:
     anchor: Literal["head", "current"] = "head"
     other_start: bool = True
     overlap: bool = False
-    polish: PolishConfig | None = None
+    polish: PolishConfig | None = field(default_factory=PolishConfig)
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -166,7 +169,7 @@ class PipelineConfig:
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
         base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None,
-                    anchor="head", other_start=False, verifier=VerifierConfig())
+                    anchor="head", other_start=False, verifier=VerifierConfig(), polish=None)
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
@@ -301,7 +304,7 @@ class BronchOptPipeline:
                 d = parts.verifier.decide(np.stack(candidates), evidence, camera, known=np.array(known), scale=scale)
             T, s_T = d.pose, d.scores[d.index]
             s_init = d.scores[0] if k == 0 else s_init
-        if cfg.polish is not None and cfg.polish.steps and not np.array_equal(T, T_init):
+        if cfg.refine and cfg.polish is not None and cfg.polish.steps and not np.array_equal(T, T_init):
             with timer("polish_s"), parts.raycaster.threaded(casts):
                 T, s_T = polish(parts.verifier, T, s_T, evidence, camera, cfg.polish)
             if not np.array_equal(trajectory[-1], T):
