@@ -68,17 +68,29 @@ def test_bad_polish_settings_are_refused(bad):
 
 
 def test_the_pipeline_does_not_polish_a_kept_T_init(bench):  # noqa: F811
-    """From the true pose with the true depth, every head step scores worse: the loop keeps T_init, and
-    the polish does not run (it would move the pose by a hair)."""
+    """A gate no candidate passes keeps T_init, and the polish does not run (it would move it by a hair)."""
+    enc, head = _random("poseopt", seed=0)
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refiner=FAST_REFINER, polish=PolishConfig(),
+                                                           verifier=registration_verifier(max_score=1e-12)),
+                             estimator=shading_depth)
+    frame, case, pair = next(_frames(bench))
+    res = pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
+    np.testing.assert_array_equal(res.pose, pair.T_init)
+    assert "polish_s" not in res.timings
+
+
+def test_the_polish_is_on_in_bronchopt_and_off_without_the_refiner_and_in_the_papers_loop(bench):  # noqa: F811
+    from bronchopt.register.pipeline import VARIANTS
+
+    assert PipelineConfig().polish == PolishConfig() and PipelineConfig.paper().polish is None
+    assert VARIANTS["bronchopt"]["refine"] and not VARIANTS["bronchopt-no-diffrend"]["refine"]
+    # without the refiner (Table 3's "no DiffRend" rows) an accepted head step is not polished
     enc, head = _random("poseopt", seed=1)
-    with torch.no_grad():
-        head.delta_head.weight.normal_(std=0.5)
     frame, case, pair = _oracle_frame(bench)
-    T_true = case.poses[pair.frame_id]
-    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(rounds=1, refine=False, depth="oracle",
-                                                           polish=PolishConfig()))
-    res = pipe.register(frame, case.anatomy(), T_true, case.camera)
-    np.testing.assert_array_equal(res.pose, T_true)
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refine=False, depth="oracle", polish=PolishConfig(),
+                                                           verifier=registration_verifier(max_score=np.inf)))
+    res = pipe.register(frame, case.anatomy(), pair.T_init, case.camera)
+    assert not np.array_equal(res.pose, pair.T_init)  # the head's step was accepted
     assert "polish_s" not in res.timings
 
 
