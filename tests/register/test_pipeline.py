@@ -180,7 +180,9 @@ def test_anchor_current_adds_the_heads_proposal_to_the_starts_of_diffrend(bench)
     enc, _ = _random("poseopt")
     frame, case, pair = _oracle_frame(bench)
     T_true, anatomy = case.poses[pair.frame_id], case.anatomy()
-    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor="current", other_start=True)
+    # without the polish, which `DiffRendMethod` does not run
+    config = PipelineConfig(refiner=FAST_REFINER, depth="oracle", hypotheses=None, anchor="current", other_start=True,
+                            polish=None)
     res = BronchOptPipeline(enc, _FixedHead(T_true), 32, config).register(frame, anatomy, pair.T_init, case.camera)
     assert np.linalg.norm(res.pose[:3, 3] - T_true[:3, 3]) < 0.05
 
