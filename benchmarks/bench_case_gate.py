@@ -92,10 +92,10 @@ def rows_of(res_dir: Path, q90: dict) -> list[dict]:
     return rows
 
 
-def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
-    """Each row's `fit` and `shading`: the depth fit and the unweighted shading term
-    (`Verifier.gate_terms`) of the pose the run wrote for its pair (`poses/<case>.txt`), with the
-    method's own verifier and depth estimate of the frame."""
+def ungated_pairs(rows: list[dict], res_dir: Path, dataset: Path, method):
+    """Per row of the run `res_dir` on `dataset`: `(row, pair, case, parts, evidence, pose)`, with the
+    method's own case parts, the evidence of its depth estimate of the frame, and the pose (4, 4) the
+    run wrote for the pair (`poses/<case>.txt`)."""
     import torch
 
     from bronchopt.geometry.tum import read_tum
@@ -114,7 +114,15 @@ def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
         frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
         with torch.inference_mode():
             evidence = parts.verifier.evidence(method.depth(frame, case.camera), pair.T_init, frame)
-        r["fit"], r["shading"] = parts.verifier.gate_terms(poses[pair.case][pair.pair_id], evidence, case.camera)
+        yield r, pair, case, parts, evidence, np.array(poses[pair.case][pair.pair_id])
+
+
+def add_fits(rows: list[dict], res_dir: Path, dataset: Path, method) -> None:
+    """Each row's `fit` and `shading`: the depth fit and the unweighted shading term
+    (`Verifier.gate_terms`) of the pose the run wrote for its pair (`poses/<case>.txt`), with the
+    method's own verifier and depth estimate of the frame."""
+    for r, _, case, parts, evidence, pose in ungated_pairs(rows, res_dir, dataset, method):
+        r["fit"], r["shading"] = parts.verifier.gate_terms(pose, evidence, case.camera)
 
 
 def outcome(rows: list[dict], gate, key: str = "score") -> dict[str, np.ndarray]:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_case_gate import method_for, rows_of  # noqa: E402
+from bench_case_gate import method_for, rows_of, ungated_pairs  # noqa: E402
 from common import machine_lines  # noqa: E402
 
 from bronchopt.eval.metrics import precise, worse_than_initial  # noqa: E402
@@ -37,27 +37,11 @@ def simulate(res_dir: Path, dataset: Path, method, config) -> list[dict]:
     and the gates' terms (depth fit, shading) of the ungated and the polished pose."""
     import torch
 
-    from bronchopt.dataset.reader import load_dataset
     from bronchopt.geometry.se3 import rotation_angle, translation_distance
-    from bronchopt.geometry.tum import read_tum
-    from bronchopt.register.base import Frame
     from bronchopt.register.polish import polish
 
-    ds = load_dataset(dataset)
-    pairs = {(p.case, p.pair_id): p for p in ds.pairs()}
-    poses = {}
-    for name in ds.cases:
-        ids, T = read_tum(res_dir / "poses" / f"{name}.txt")
-        poses[name] = {int(i): T[k].numpy() for k, i in enumerate(ids)}
     out = []
-    for r in rows_of(res_dir, {}):
-        pair = pairs[(r["case"], int(r["pair_id"]))]
-        case = ds.cases[pair.case]
-        parts, _ = method.parts_for(case.anatomy())
-        frame = Frame(case=case.name, frame_id=pair.frame_id, rgb=case.image(pair.frame_id))
-        with torch.inference_mode():
-            evidence = parts.verifier.evidence(method.depth(frame, case.camera), pair.T_init, frame)
-        P0 = np.array(poses[pair.case][pair.pair_id])
+    for r, pair, case, parts, evidence, P0 in ungated_pairs(rows_of(res_dir, {}), res_dir, dataset, method):
         row = {"case": r["case"], "pair_id": int(r["pair_id"]), "level": r["level"],
                "t0": float(r["init_trans_err_mm"]), "a0": float(r["init_rot_err_rad"]),
                "t": float(r["trans_err_mm"]), "a": float(r["rot_err_rad"])}
