@@ -10,6 +10,9 @@ a closed loop, and the ablations of the paper's Table 3.
         R = DiffRend(steps[-1], d_e)       (j steps) paper j = 3; skipped without the refiner;
                                            T is one more start (`other_start`, on by default)
         T = verifier.decide([T, *steps, R])          replaces T only if the verifier prefers a candidate
+    T = polish(T)                                    downhill on the verifier's score, if T is not T_init
+                                                     and the refiner ran (`polish`, since session 18)
+    T = verifier.decide([T_init, T])                 the evidence gates judge the final pose
     every intermediate pose goes into the trajectory
 
 So the loop cannot walk away: the current pose is itself a candidate, and each round's result replaces
@@ -45,7 +48,7 @@ pay either (0.57, 0.61, 0.61 mm). The paper's loop (k = i = j = 3) is `PipelineC
 `RegistrationResult.timings` (seconds): `setup_s` (per-case state, first frame of a case),
 `encode_frame_s`, `depth_s` (the estimate), `render_s` (depth at each round's pose), `encode_depth_s`,
 `pose_s` (the head's steps and warps), `refine_s` (the refiner and the hypotheses in all rounds),
-`verify_s` (the verifier's decisions). A blank frame returns `T_init` with confidence 0.
+`verify_s` (the verifier's decisions), `polish_s` (the polish). A blank frame returns `T_init` with confidence 0.
 """
 
 from __future__ import annotations
