@@ -60,23 +60,15 @@ def simulate(res_dir: Path, dataset: Path, method, config) -> list[dict]:
     return out
 
 
-def passes(fit: np.ndarray, shading: np.ndarray, gate: dict) -> np.ndarray:
-    """(N,) bool: the shipped evidence gates (`Verifier.decide`) pass a pose with these terms."""
-    loose = gate["look_max_score"]
-    ok = fit <= gate["max_score"]
-    if loose is not None:
-        ok |= (fit <= loose) & (shading <= gate["look_max_shading"])
-    return ok
-
-
-def outcomes(rows: list[dict], gate: dict) -> dict[str, dict[str, np.ndarray]]:
-    """Final errors per pair, shipped and with the polish."""
+def outcomes(rows: list[dict], verifier) -> dict[str, dict[str, np.ndarray]]:
+    """Final errors per pair, shipped and with the polish, under the evidence gates of `verifier`
+    (the shipped `VerifierConfig`)."""
     g = {k: np.array([r[k] for r in rows], dtype=float) for k in ("t0", "a0", "t", "a", "fit", "sh", "tp", "ap",
                                                                     "fitp", "shp")}
-    moved = passes(g["fit"], g["sh"], gate)
+    moved = verifier.passes_gates(g["fit"], g["sh"])
     res = {}
     for name, t, a, move in (("shipped", g["t"], g["a"], moved),
-                             ("polish", g["tp"], g["ap"], moved & passes(g["fitp"], g["shp"], gate))):
+                             ("polish", g["tp"], g["ap"], moved & verifier.passes_gates(g["fitp"], g["shp"]))):
         T, A = np.where(move, t, g["t0"]), np.where(move, a, g["a0"])
         res[name] = {"t": T, "a": A, "worse": worse_than_initial(T, A, g["t0"], g["a0"]),
                      "precise": precise(T, A), "kept": ~move}
@@ -122,7 +114,7 @@ def main() -> None:
             rows += part
             print(f"  {name} {s}: {len(part)} pairs", flush=True)
         all_rows[name] = rows
-        res = outcomes(rows, gate)
+        res = outcomes(rows, v)
         group = np.array([r["set"].split("_")[0] for r in rows])
         level = np.array([r["level"] for r in rows])
         every = np.ones(len(rows), dtype=bool)

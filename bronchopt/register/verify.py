@@ -149,6 +149,18 @@ class VerifierConfig:
             raise ValueError("case_gate_views must be >= 1 and case_gate_quantile in [0, 1]")
         check_literals(self)
 
+    def passes_gates(self, fit, term, max_score: float | None = None):
+        """Whether the evidence gates pass a pose whose depth fit is `fit` and whose unweighted shading
+        term is `term` (scalars or (N,) arrays; `Verifier.gate_terms`): the fit is at most `max_score`
+        (None: this config's; a `Verifier` passes the gate in force), or the look-aware gate's
+        `look_max_score` with a term at most `look_max_shading`. NaN passes nothing. The relative gate,
+        which needs the frame's scale, is `Verifier.decide`'s own. Returns bool or (N,) bool."""
+        fit, term = np.asarray(fit, dtype=np.float64), np.asarray(term, dtype=np.float64)
+        ok = fit <= (self.max_score if max_score is None else max_score)
+        if self.look_max_score is not None:
+            ok = ok | ((fit <= self.look_max_score) & (term <= self.look_max_shading))
+        return ok if ok.ndim else bool(ok)
+
 
 REGISTRATION_SHADING = 0.3
 """The shading weight of the registration methods' verifier (`registration_verifier`: `bronchopt`, its
@@ -394,9 +406,7 @@ class Verifier:
         else:
             fit = scores[best] if not self._extra_terms else self.depth_fit(C[best], evidence, camera)
             term = np.inf
-        looks_trained = (self.config.look_max_score is not None and fit <= self.config.look_max_score
-                         and term <= self.config.look_max_shading)
-        if ((not fit <= self.max_score and not looks_trained)
+        if (not self.config.passes_gates(fit, term, self.max_score)
                 or (relative and not fit <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))

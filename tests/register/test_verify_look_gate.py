@@ -72,3 +72,14 @@ def test_the_decision_takes_the_looser_gate_only_where_the_light_fits(scene, cam
 def test_bad_look_gate_settings_are_refused(bad):
     with pytest.raises(ValueError):
         VerifierConfig(**bad)
+
+
+def test_the_gates_judge_arrays_as_the_decision_judges_one_pose():
+    """`VerifierConfig.passes_gates` is the decision's own gate (the cases above), for arrays too."""
+    fit = np.array([0.004, 0.008, 0.008, 0.012, np.nan])
+    term = np.array([1.0, 0.02, 0.05, 0.0, 0.0])
+    looks = VerifierConfig(look_max_score=0.01)
+    np.testing.assert_array_equal(looks.passes_gates(fit, term), [True, True, False, False, False])
+    np.testing.assert_array_equal(VerifierConfig().passes_gates(fit, term), [True, False, False, False, False])
+    assert looks.passes_gates(0.008, 0.02) is True and looks.passes_gates(0.008, 0.02, max_score=0.001) is True
+    assert VerifierConfig().passes_gates(0.008, 0.0, max_score=0.01) is True  # the gate in force
