@@ -9,7 +9,10 @@ winner to a nearby minimum of the verifier's score by a pattern search in the ca
 
 Each step scores the 12 poses `T exp(±delta e_i)` (a shift of `trans_mm` along each camera axis and a
 turn of `rot_rad` about it) in one batched render, moves to the best if it scores lower, and halves
-both steps where none does. The verifier is the only judge, and the evidence gates still judge the
+both steps where none does. With `pivots_mm`, each step also scores 4 turns per pivot: ±`rot_rad` about
+the camera's x and y axes through a point `pivot` mm ahead on the optical axis. Such a turn moves the
+camera sideways while the point ahead stays on the same pixel: the valley of a tube's depth map, along
+which a sideways shift and a tilt of the optical axis trade, and where single-axis moves stall. The verifier is the only judge, and the evidence gates still judge the
 polished pose in the final decision, so a frame without evidence is never moved by it.
 """
 
@@ -21,10 +24,10 @@ import numpy as np
 import torch
 
 from bronchopt.geometry.camera import Camera
-from bronchopt.geometry.se3 import right_perturb
+from bronchopt.geometry.se3 import se3_exp
 from bronchopt.register.verify import Evidence, Verifier
 
-__all__ = ["PolishConfig", "polish"]
+__all__ = ["PolishConfig", "moves", "polish"]
 
 
 @dataclass(frozen=True)
@@ -32,18 +35,40 @@ class PolishConfig:
     """Settings of the polish; chosen on procedural phantoms (BENCHMARKS.md "Session 18").
 
     Attributes:
-        steps: pattern-search steps (each one batched render of 12 poses); 0: off.
+        steps: pattern-search steps (each one batched render of 12 + 4 x len(pivots_mm) poses); 0: off.
         rot_rad: the first turn (rad) about each camera axis.
         trans_mm: the first shift (mm) along each camera axis.
+        pivots_mm: distances (mm, > 0) ahead of the camera on its optical axis about which each step
+            also turns the camera (about its x and y axes); (): the 12 single-axis moves alone.
     """
 
     steps: int = 6
     rot_rad: float = 0.04
     trans_mm: float = 0.3
+    pivots_mm: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.steps < 0 or not (self.rot_rad > 0 and self.trans_mm > 0):
             raise ValueError("steps must be >= 0, rot_rad > 0 (rad) and trans_mm > 0 (mm)")
+        object.__setattr__(self, "pivots_mm", tuple(float(d) for d in self.pivots_mm))
+        if not all(np.isfinite(d) and d > 0 for d in self.pivots_mm):
+            raise ValueError("pivots_mm must be distances > 0 (mm) ahead of the camera")
+
+
+def moves(rot_rad: float, trans_mm: float, pivots_mm: tuple[float, ...] = ()) -> np.ndarray:
+    """`(12 + 4 len(pivots_mm), 4, 4)` float64 camera-frame moves `M` (a pose becomes `T @ M`): the shifts
+    of ±`trans_mm` along and turns of ±`rot_rad` about each camera axis, then per pivot the turns of
+    ±`rot_rad` about the camera's x and y axes through the point (0, 0, pivot) mm, which each keep."""
+    xi = np.concatenate([np.eye(6), -np.eye(6)]) * np.array([trans_mm] * 3 + [rot_rad] * 3)
+    turns = np.concatenate([np.eye(6)[3:5], -np.eye(6)[3:5]]) * rot_rad  # (4, 6): +x, +y, -x, -y
+    M = [se3_exp(torch.from_numpy(xi)).numpy()]
+    R = se3_exp(torch.from_numpy(turns)).numpy()[:, :3, :3]
+    for d in pivots_mm:
+        p = np.array([0.0, 0.0, d])
+        m = np.tile(np.eye(4), (len(R), 1, 1))
+        m[:, :3, :3], m[:, :3, 3] = R, p - R @ p
+        M.append(m)
+    return np.concatenate(M)
 
 
 def polish(verifier: Verifier, pose: np.ndarray, score: float, evidence: Evidence, camera: Camera,
@@ -54,10 +79,8 @@ def polish(verifier: Verifier, pose: np.ndarray, score: float, evidence: Evidenc
     T = np.array(pose, dtype=np.float64).reshape(4, 4)
     s = float(score) if np.isfinite(score) else float(verifier.score(T, evidence, camera)[0])
     rot, trans = config.rot_rad, config.trans_mm
-    basis = np.concatenate([np.eye(6), -np.eye(6)])  # (12, 6) tangents [v, omega]
     for _ in range(config.steps):
-        xi = torch.from_numpy(basis * np.array([trans] * 3 + [rot] * 3))
-        C = right_perturb(torch.from_numpy(T)[None].expand(len(xi), 4, 4), xi).numpy()
+        C = (torch.from_numpy(T)[None] @ torch.from_numpy(moves(rot, trans, config.pivots_mm))).numpy()
         scores = verifier.score(C, evidence, camera)
         j = int(np.argmin(scores))
         if scores[j] < s:

@@ -9,7 +9,7 @@ import torch
 
 from bronchopt.geometry.se3 import rotation_angle, se3_exp, translation_distance
 from bronchopt.register.pipeline import BronchOptPipeline, PipelineConfig
-from bronchopt.register.polish import PolishConfig, polish
+from bronchopt.register.polish import PolishConfig, moves, polish
 from bronchopt.register.refiner import Refiner
 from bronchopt.register.verify import Evidence, Verifier, registration_verifier
 from tests.register.conftest import centerline_poses, true_depth
@@ -61,7 +61,38 @@ def test_the_polish_with_no_steps_or_at_the_minimum_returns_its_start(setting, c
     np.testing.assert_array_equal(T, start)
 
 
-@pytest.mark.parametrize("bad", [dict(steps=-1), dict(rot_rad=0.0), dict(trans_mm=-0.1)])
+def test_the_moves_are_single_axis_shifts_and_turns_then_turns_about_points_ahead():
+    M = moves(0.04, 0.3)
+    assert M.shape == (12, 4, 4)
+    xi = np.concatenate([np.eye(6), -np.eye(6)]) * np.array([0.3] * 3 + [0.04] * 3)
+    np.testing.assert_array_equal(M, se3_exp(torch.from_numpy(xi)).numpy())
+    P = moves(0.04, 0.3, (4.0, 12.0))
+    assert P.shape == (20, 4, 4)
+    np.testing.assert_array_equal(P[:12], M)
+    for k, d in enumerate((4.0, 12.0)):
+        ahead = np.array([0.0, 0.0, d, 1.0])
+        for m in P[12 + 4 * k: 16 + 4 * k]:
+            # the point `d` mm ahead keeps its camera coordinates (same pixel, same depth) ...
+            np.testing.assert_allclose(np.linalg.solve(m, ahead), ahead, atol=1e-12)
+            # ... while the camera turns by rot_rad about an axis across the optical axis and moves sideways
+            assert abs(np.degrees(np.arccos((np.trace(m[:3, :3]) - 1) / 2)) - np.degrees(0.04)) < 1e-9
+            assert abs(m[2, 2] - np.cos(0.04)) < 1e-12 and np.linalg.norm(m[:2, 3]) > 0.9 * d * 0.04
+
+
+def test_turns_about_a_point_ahead_follow_the_valley_single_axis_moves_stall_in(setting, renderer, camera):
+    """A start off the truth by a turn about a point 8 mm ahead (a sideways shift and a tilt that leave
+    the view ahead in place): with the true depth, the pivot moves get closer in the same steps."""
+    T_gt, _, verifier, _ = setting
+    start = T_gt @ moves(0.05, 0.3, (8.0,))[12]
+    evidence = Evidence(true_depth(renderer, T_gt, camera), start, _frame(renderer, T_gt, camera))
+    plain, s_plain = polish(verifier, start, float("nan"), evidence, camera, PolishConfig(steps=6))
+    pivot, s_pivot = polish(verifier, start, float("nan"), evidence, camera, PolishConfig(steps=6, pivots_mm=(8.0,)))
+    assert s_pivot < s_plain
+    assert _errors(pivot, T_gt)[1] < _errors(plain, T_gt)[1] and _errors(pivot, T_gt)[0] < _errors(plain, T_gt)[0]
+
+
+@pytest.mark.parametrize("bad", [dict(steps=-1), dict(rot_rad=0.0), dict(trans_mm=-0.1), dict(pivots_mm=(0.0,)),
+                                 dict(pivots_mm=(5.0, float("nan")))])
 def test_bad_polish_settings_are_refused(bad):
     with pytest.raises(ValueError):
         PolishConfig(**bad)
