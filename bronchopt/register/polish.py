@@ -1,4 +1,4 @@
-"""A last local search on the verifier's own score (issue 9, session 18).
+"""A last local search on the verifier's own score (issue 9, sessions 18 and 19).
 
 The refiner's Levenberg-Marquardt follows the depth fit alone; the verifier then picks among the
 poses it visited by the full score (depth fit + SDF + tracker prior + the shading term). So the
@@ -9,11 +9,14 @@ winner to a nearby minimum of the verifier's score by a pattern search in the ca
 
 Each step scores the 12 poses `T exp(±delta e_i)` (a shift of `trans_mm` along each camera axis and a
 turn of `rot_rad` about it) in one batched render, moves to the best if it scores lower, and halves
-both steps where none does. With `pivots_mm`, each step also scores 4 turns per pivot: ±`rot_rad` about
-the camera's x and y axes through a point `pivot` mm ahead on the optical axis. Such a turn moves the
-camera sideways while the point ahead stays on the same pixel: the valley of a tube's depth map, along
-which a sideways shift and a tilt of the optical axis trade, and where single-axis moves stall. The verifier is the only judge, and the evidence gates still judge the
-polished pose in the final decision, so a frame without evidence is never moved by it.
+both steps where none does. Each step also scores 4 turns per pivot of `pivots_mm` (4 and 12 mm by
+default): ±`rot_rad` about the camera's x and y axes through a point that far ahead on the optical axis.
+Such a turn moves the camera sideways while the point ahead stays on the same pixel: the valley of a
+tube's depth map, along which a sideways shift and a tilt of the optical axis trade, and where
+single-axis moves stall. By default a step scores 20 poses, 12 times.
+
+The verifier is the only judge, and the evidence gates still judge the polished pose in the final
+decision, so a frame without evidence is never moved by it.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ __all__ = ["PolishConfig", "moves", "polish"]
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """Settings of the polish; chosen on procedural phantoms (BENCHMARKS.md "Session 18").
+    """Settings of the polish; chosen on procedural phantoms (BENCHMARKS.md "Session 18"; the pivots and
+    12 steps, "Session 19").
 
     Attributes:
         steps: pattern-search steps (each one batched render of 12 + 4 x len(pivots_mm) poses); 0: off.
@@ -42,10 +46,10 @@ class PolishConfig:
             also turns the camera (about its x and y axes); (): the 12 single-axis moves alone.
     """
 
-    steps: int = 6
+    steps: int = 12
     rot_rad: float = 0.04
     trans_mm: float = 0.3
-    pivots_mm: tuple[float, ...] = ()
+    pivots_mm: tuple[float, ...] = (4.0, 12.0)
 
     def __post_init__(self) -> None:
         if self.steps < 0 or not (self.rot_rad > 0 and self.trans_mm > 0):

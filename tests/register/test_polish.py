@@ -41,13 +41,15 @@ def test_the_polish_scores_lower_within_its_reach_and_turns_toward_the_truth(set
     T, s = polish(verifier, start, float("nan"), evidence, camera, config)
     assert s < s0
     np.testing.assert_allclose(s, verifier.score(T, evidence, camera)[0], rtol=1e-9)
-    # each step moves by at most one shift and one turn along one axis, and the steps only shrink
+    # each step moves by one shift along or one turn about one axis (a turn about a point d mm ahead
+    # moves the camera by at most d * rot_rad), and the steps only shrink
     moved_mm, turned_rad = _errors(T, start)
-    assert moved_mm <= config.steps * config.trans_mm + 1e-9 and turned_rad <= config.steps * config.rot_rad + 1e-9
-    # with the true depth the turn is what the score pins: the rotation error falls (0.061 -> 0.037 rad
-    # here); a local pattern search need not reach the truth's own score, and the shift here it
-    # does not pin (0.40 -> 0.96 mm)
-    assert _errors(T, T_gt)[1] < 0.75 * _errors(start, T_gt)[1]
+    reach_mm = max([config.trans_mm] + [d * config.rot_rad for d in config.pivots_mm])
+    assert moved_mm <= config.steps * reach_mm + 1e-9 and turned_rad <= config.steps * config.rot_rad + 1e-9
+    # with the true depth both errors fall (0.40 mm / 0.061 rad -> 0.11 / 0.0045 here; with session 18's
+    # 6 single-axis steps the shift grew, 0.40 -> 0.96 mm, and the turn fell to 0.037 rad only)
+    assert _errors(T, T_gt)[1] < 0.25 * _errors(start, T_gt)[1]
+    assert _errors(T, T_gt)[0] < 0.5 * _errors(start, T_gt)[0]
 
 
 def test_the_polish_with_no_steps_or_at_the_minimum_returns_its_start(setting, camera):
@@ -85,7 +87,7 @@ def test_turns_about_a_point_ahead_follow_the_valley_single_axis_moves_stall_in(
     T_gt, _, verifier, _ = setting
     start = T_gt @ moves(0.05, 0.3, (8.0,))[12]
     evidence = Evidence(true_depth(renderer, T_gt, camera), start, _frame(renderer, T_gt, camera))
-    plain, s_plain = polish(verifier, start, float("nan"), evidence, camera, PolishConfig(steps=6))
+    plain, s_plain = polish(verifier, start, float("nan"), evidence, camera, PolishConfig(steps=6, pivots_mm=()))
     pivot, s_pivot = polish(verifier, start, float("nan"), evidence, camera, PolishConfig(steps=6, pivots_mm=(8.0,)))
     assert s_pivot < s_plain
     assert _errors(pivot, T_gt)[1] < _errors(plain, T_gt)[1] and _errors(pivot, T_gt)[0] < _errors(plain, T_gt)[0]
