@@ -21,7 +21,8 @@
     `+other` / `+noother`: `PipelineConfig.other_start`; `+keepN`: the refiner's `keep_starts`;
     `+stepsN`: `PipelineConfig.pose_steps`; `+shadingW`: the verifier's shading weight; `+screenS_K`:
     its coarse screen, `screen_size` S and `screen_keep` K, `+screen0` off; `+polishN`:
-    `PipelineConfig.polish` with N steps, `+polish0` off);
+    `PipelineConfig.polish` with N steps, `+polish0` off, `+polishNflat`: N steps without the pivot
+    turns, e.g. `+polish6flat`, session 18's polish);
     `--poses` keeps the registered poses, and `--compare` gives the largest pose difference between
     two such runs (the same pairs): a pure-engineering change must leave it at float noise.
 Raw lines are appended to benchmarks/results/search.txt.
@@ -258,11 +259,13 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                     method.verifier = replace(method.verifier, **changes)
                 else:
                     method.config = replace(method.config, verifier=replace(method.config.verifier, **changes))
-            elif extra.startswith("polish"):  # `PipelineConfig.polish`'s steps, e.g. +polish0 (off), +polish6
+            elif extra.startswith("polish"):  # `PipelineConfig.polish`'s steps, e.g. +polish0 (off), +polish6flat
                 from bronchopt.register.polish import PolishConfig
 
-                n = int(extra[6:])
-                method.config = replace(method.config, polish=PolishConfig(steps=n) if n else None)
+                flat = extra.endswith("flat")
+                n = int(extra[6:len(extra) - 4 * flat])
+                polish = PolishConfig(steps=n, **({"pivots_mm": ()} if flat else {})) if n else None
+                method.config = replace(method.config, polish=polish)
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
