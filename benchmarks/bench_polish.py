@@ -1,16 +1,19 @@
-"""The polish (`register/polish.py`, issue 9, session 18), simulated exactly from one ungated run per set.
+"""The polish (`register/polish.py`, issue 9, sessions 18-19), simulated from one ungated run per set.
 
     .venv/bin/python benchmarks/bench_polish.py --pool default=out/s18/sel/SET/bsu:SET,SET... \
         [--pool rand=...] [--polish '{"steps": 6}'] [--output FILE] [--rows FILE.json]
 
 `bronchopt` has one round and one final decision. With the polish on, its pose is the ungated run's
-best pose (the `poses/<case>.txt` of `evaluate --method candidates:bronchopt` with
-`BRONCHOPT_MAX_SCORE=inf`) polished on the verifier's score, where both that pose and the polished one
-pass the shipped evidence gates (the depth fit at most `max_score`, or at most `look_max_score` with a
-shading term at most `look_max_shading`), and `T_init` elsewhere. Without the polish (the shipped
-method) it is the ungated pose where that pose passes the gates. Both are computed here with the
-shipped verifier, depth estimator and `polish`, so no second registration is needed; a real run
-checks the simulation (BENCHMARKS.md "Session 18"). Phantoms only: never ATM_001 or the held-out looks.
+best pose polished on the verifier's score, where both that pose and the polished one pass the
+shipped evidence gates (the depth fit at most `max_score`, or at most `look_max_score` with a
+shading term at most `look_max_shading`), and `T_init` elsewhere. The ungated run is
+`evaluate --method candidates:bronchopt` with `BRONCHOPT_MAX_SCORE=inf BRONCHOPT_PIPELINE='{"polish":
+null}'` (its `poses/<case>.txt`): the polish, which now ships, off there. Without the polish (row `no polish`,
+session 17's method) it is the ungated pose where that pose passes the gates. Both are computed here
+with the shipped verifier, depth estimator and `polish` (with `--polish`'s settings), so no second
+registration is needed. A real run checks the simulation: it matched on all 120 pairs in session 18
+and on 29 of 30 in session 19, where a near tie between two moves went the other way (BENCHMARKS.md
+"Session 18", "Session 19"). Phantoms only: never ATM_001 or the held-out looks.
 """
 
 from __future__ import annotations
@@ -61,13 +64,13 @@ def simulate(res_dir: Path, dataset: Path, method, config) -> list[dict]:
 
 
 def outcomes(rows: list[dict], verifier) -> dict[str, dict[str, np.ndarray]]:
-    """Final errors per pair, shipped and with the polish, under the evidence gates of `verifier`
-    (the shipped `VerifierConfig`)."""
+    """Final errors per pair, without (`no polish`) and with the polish, under the evidence gates of
+    `verifier` (the shipped `VerifierConfig`)."""
     g = {k: np.array([r[k] for r in rows], dtype=float) for k in ("t0", "a0", "t", "a", "fit", "sh", "tp", "ap",
                                                                     "fitp", "shp")}
     moved = verifier.passes_gates(g["fit"], g["sh"])
     res = {}
-    for name, t, a, move in (("shipped", g["t"], g["a"], moved),
+    for name, t, a, move in (("no polish", g["t"], g["a"], moved),
                              ("polish", g["tp"], g["ap"], moved & verifier.passes_gates(g["fitp"], g["shp"]))):
         T, A = np.where(move, t, g["t0"]), np.where(move, a, g["a0"])
         res[name] = {"t": T, "a": A, "worse": worse_than_initial(T, A, g["t0"], g["a0"]),

@@ -271,7 +271,7 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
                                                                        keep_starts=int(extra[4:])))
             else:
                 raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
-                                 "+keepN, +stepsN, +shadingW, +screenS_K, +polishN)")
+                                 "+keepN, +stepsN, +shadingW, +screenS_K, +polishN, +polishNflat)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]

@@ -147,8 +147,10 @@ class PipelineConfig:
             the verifier's own score (`register/polish.py`) before the final decision, whose evidence
             gates judge the polished pose. Part of the refinement stage: it runs only with `refine`
             (Table 3's rows without the refiner have none), and the paper's loop keeps it off (None).
-            On by default: on 960 fresh phantom pairs it lowered `bronchopt`'s errors from 0.337 mm /
-            0.0724 rad to 0.287 / 0.0591 (BENCHMARKS.md "Session 18").
+            On by default: on 960 fresh phantom pairs session 18's single-axis polish lowered
+            `bronchopt`'s errors from 0.337 mm / 0.0724 rad to 0.287 / 0.0591, and on 960 more the turns
+            about points ahead and 12 steps lowered them from 0.269 / 0.0608 to 0.249 / 0.0555
+            (BENCHMARKS.md "Session 18", "Session 19").
     """
 
     rounds: int = 1
