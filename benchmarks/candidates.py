@@ -12,7 +12,9 @@ test-time augmentation (`models.depth_net.TTA_ELEMENTS`; default `DEFAULT_TTA`);
 `BRONCHOPT_DEPTH_ENSEMBLE`: instead, a `DepthEnsemble` written `PATH:K,K+PATH:K,K` (each network with
 its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shipped `depth_net.pt`, which is session 10's ctr since then and was ct3,
 `benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_DEPTH_FALLBACK`: instead, `PATH:TAU`, a `DepthFallback` from the shipped estimator to
-the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
+the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_DEPTH_ROUTER`:
+instead, `PATH:TAU`, a `DepthRouter` from the shipped network (four turns) to the network PATH (four turns)
+where a one-pass probe of PATH lies more than SI TAU from the shipped estimate (session 20); `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_VERIFIER`: JSON
 `VerifierConfig` fields (after the others), e.g. `{"shading": 0.3}`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
@@ -70,9 +72,13 @@ def _members(spec: str) -> list[tuple[str | None, tuple[int, ...]]]:
 
 def _estimator():
     """The environment's depth network and test-time augmentation (see the module docstring)."""
-    from bronchopt.models.depth_net import DepthFallback
+    from bronchopt.models.depth_net import DepthFallback, DepthRouter
 
     ensemble, fallback = os.environ.get("BRONCHOPT_DEPTH_ENSEMBLE"), os.environ.get("BRONCHOPT_DEPTH_FALLBACK")
+    router = os.environ.get("BRONCHOPT_DEPTH_ROUTER")
+    if router:
+        path, _, tau = router.rpartition(":")
+        return DepthRouter(load_depth_estimator(None, 4), load_depth_estimator(path, 4), float(tau))
     if fallback:
         path, _, tau = fallback.rpartition(":")
         primary = load_depth_estimator(None)
@@ -110,7 +116,7 @@ def bronchopt() -> pipeline.BronchOptPipeline:
     if os.environ.get("BRONCHOPT_REFINER"):
         changes["refiner"] = pipeline.pipeline_refiner(**_refiner_overrides())
     depth_env = any(os.environ.get(k) for k in ("BRONCHOPT_DEPTH_NET", "BRONCHOPT_DEPTH_TTA", "BRONCHOPT_DEPTH_ENSEMBLE",
-                                                "BRONCHOPT_DEPTH_FALLBACK"))
+                                                "BRONCHOPT_DEPTH_FALLBACK", "BRONCHOPT_DEPTH_ROUTER"))
     if steps is not None:
         changes["pose_steps"] = int(steps)
     return pipeline.shipped_pipeline(**{**pipeline.VARIANTS["bronchopt"], **changes}, weights=weights,

@@ -62,7 +62,9 @@ __all__ = [
     "DepthEnsemble",
     "depth_ensemble",
     "DepthFallback",
+    "DepthRouter",
     "disagreement",
+    "log_depth_distance",
     "load_depth_estimator",
     "save_depth_net",
     "parameter_count",
@@ -320,6 +322,71 @@ class DepthFallback:
         if away.any():
             depth[away] = self.fallback(rgb[away]).to(depth.dtype)
         return depth
+
+
+def log_depth_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, h, w), (B, h, w) log-depths (any additive constant each) -> (B,): the mean over pixels of the
+    squared difference once each image's mean difference is removed, i.e. the scale-invariant error SI
+    of one estimate against the other (`eval.metrics.scale_invariant_log`, DESIGN §6)."""
+    if a.shape != b.shape or a.ndim != 3:
+        raise ValueError(f"log_depth_distance needs two (B, h, w) log-depths of one shape, got {tuple(a.shape)} "
+                         f"and {tuple(b.shape)}")
+    d = a - b
+    return (d - d.mean(dim=(-2, -1), keepdim=True)).pow(2).mean(dim=(-2, -1))
+
+
+class DepthRouter:
+    """A `DepthEstimator` that reads a frame with `primary` (a network of our shading) unless a probe of
+    `secondary` (a network of many looks, its first test-time element) reads it differently: where the
+    two estimates lie more than `max_distance` apart (`log_depth_distance`), the frame is estimated by
+    `secondary` with all its elements instead. On our shading the two networks agree, and the frame gets
+    the primary's estimate exactly; on a look the primary never saw they part, and the secondary, which
+    saw many, reads it (BENCHMARKS.md "Session 20"). Costs the primary's elements plus one, and the
+    secondary's other elements where it routes.
+
+    Args:
+        primary: a `DepthNetEstimator`.
+        secondary: a `DepthNetEstimator` of the same input size.
+        max_distance: the largest distance at which the primary is kept (>= 0).
+    """
+
+    def __init__(self, primary: DepthNetEstimator, secondary: DepthNetEstimator, max_distance: float) -> None:
+        if primary.net.config.size != secondary.net.config.size:
+            raise ValueError(f"a DepthRouter's networks need one input size, got {primary.net.config.size} "
+                             f"and {secondary.net.config.size}")
+        if not max_distance >= 0:
+            raise ValueError(f"max_distance must be >= 0, got {max_distance!r}")
+        self.primary, self.secondary, self.max_distance = primary, secondary, float(max_distance)
+
+    @property
+    def tta(self) -> int:
+        return self.primary.tta
+
+    @property
+    def device(self) -> torch.device:
+        return self.primary.device
+
+    @torch.no_grad()
+    def route(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """rgb: (B, 3, H, W) in [0, 1] -> (log-depth (B, h, w) at the networks' size, routed (B,) bool:
+        True where the secondary read the frame)."""
+        z = self.primary.log_depth(rgb)
+        first, rest = self.secondary.elements[:1], self.secondary.elements[1:]
+        probe = DepthNetEstimator(self.secondary.net, elements=first).element_log_depths(rgb)
+        away = log_depth_distance(z, probe[0].to(z.device)) > self.max_distance
+        if away.any():
+            zs = probe[:, away]
+            if rest:
+                more = DepthNetEstimator(self.secondary.net, elements=rest).element_log_depths(rgb[away.to(rgb.device)])
+                zs = torch.cat([zs, more])
+            z = z.clone()
+            z[away] = zs.mean(0).to(z.dtype)
+        return z, away
+
+    @torch.no_grad()
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
+        """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
+        return _relative_depth(self.route(rgb)[0], rgb)
 
 
 def _check_rgb(rgb: torch.Tensor) -> None:

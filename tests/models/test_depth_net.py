@@ -182,3 +182,44 @@ def test_a_fallback_replaces_only_the_images_its_primary_disagrees_on():
         DepthFallback(DepthNetEstimator(net), fallback, 1.0)  # one element cannot disagree
     with pytest.raises(ValueError):
         DepthFallback(primary, fallback, -1.0)
+
+
+def test_log_depth_distance_is_the_scale_invariant_error_between_the_estimates():
+    from bronchopt.eval.metrics import scale_invariant_log
+    from bronchopt.models.depth_net import log_depth_distance
+
+    torch.manual_seed(0)
+    a, b = torch.randn(2, 8, 8), torch.randn(2, 8, 8)
+    assert torch.allclose(log_depth_distance(a, a + 2.5), torch.zeros(2), atol=1e-6)  # a scale is no distance
+    d = log_depth_distance(a, b)
+    for i in range(2):
+        si = scale_invariant_log(torch.exp(a[i]).numpy(), torch.exp(b[i]).numpy())
+        assert float(d[i]) == pytest.approx(si, rel=1e-4)
+    with pytest.raises(ValueError):
+        log_depth_distance(a, b[:1])
+
+
+def test_a_router_reads_with_the_secondary_only_where_the_two_networks_part():
+    from bronchopt.models.depth_net import DepthRouter, log_depth_distance
+
+    torch.manual_seed(0)
+    net, other = DepthNet(SMALL).eval(), DepthNet(SMALL).eval()
+    rgb = torch.rand(3, 3, 32, 32)
+    primary, secondary = DepthNetEstimator(net, tta=4), DepthNetEstimator(other, tta=4)
+    with torch.no_grad():
+        dist = log_depth_distance(primary.log_depth(rgb), DepthNetEstimator(other).log_depth(rgb))
+    tau = float(dist.sort().values[1])  # the two images the networks read alike stay with the primary
+    router = DepthRouter(primary, secondary, tau)
+    z, routed = router.route(rgb)
+    assert routed.tolist() == (dist > tau).tolist() and int(routed.sum()) == 1
+    d = router(rgb)
+    assert torch.allclose(d[~routed], primary(rgb)[~routed], atol=1e-6)
+    assert torch.allclose(d[routed], secondary(rgb[routed]), atol=1e-5)  # the probe and the other three turns
+    assert d.shape == (3, 32, 32) and router.tta == 4
+    # at or above every distance it is the primary exactly; at 0 it is the secondary everywhere
+    assert torch.equal(DepthRouter(primary, secondary, float(dist.max()))(rgb), primary(rgb))
+    assert torch.allclose(DepthRouter(primary, secondary, 0.0)(rgb), secondary(rgb), atol=1e-5)
+    with pytest.raises(ValueError):
+        DepthRouter(primary, secondary, -1.0)
+    with pytest.raises(ValueError):
+        DepthRouter(primary, DepthNetEstimator(DepthNet(DepthNetConfig(size=64, channels=(4, 8, 8), head_channels=4))), 1.0)
