@@ -30,15 +30,20 @@ from common import machine_lines, write_results  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
-def frame_rows(router: DepthRouter, root: Path) -> np.ndarray:
-    """(N, 4) per frame: distance, SI primary, SI secondary, SI router (router at tau `router.max_distance`)."""
+def frame_rows(router: DepthRouter, root: Path, distances_only: bool = False) -> np.ndarray:
+    """(N, 4) per frame: distance, SI primary, SI secondary (four turns), SI router (at `router.max_distance`);
+    with `distances_only`, (N, 1): the distance alone (the primary and the probe, five passes a frame)."""
     rows = []
+    probe = DepthNetEstimator(router.secondary.net, elements=router.secondary.elements[:1])
     with torch.no_grad():
         for rgb, d_g in views(root):
             za = router.primary.log_depth(rgb)
+            if distances_only:
+                rows.append([float(log_depth_distance(za, probe.log_depth(rgb))[0])])
+                continue
             zb = router.secondary.element_log_depths(rgb)
-            dist = float(log_depth_distance(za, zb[:1].mean(0))[0])
-            zr, _ = router.route(rgb)
+            dist = float(log_depth_distance(za, zb[0])[0])
+            zr = zb.mean(0) if dist > router.max_distance else za  # what `DepthRouter.route` returns (tested)
             rows.append([dist, si_of(za[0], d_g), si_of(zb.mean(0)[0], d_g), si_of(zr[0], d_g)])
     return np.array(rows)
 
@@ -61,7 +66,7 @@ def main() -> None:
     if args.calibrate:
         per = {}
         for root in args.calibrate:
-            r = frame_rows(router, root)
+            r = frame_rows(router, root, distances_only=True)
             per[root.name] = r
             print(f"{root.name}: {len(r)} frames, largest distance {r[:, 0].max():.5f}", flush=True)
         allr = np.concatenate(list(per.values()))
