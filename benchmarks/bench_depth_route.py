@@ -1,7 +1,8 @@
 """A depth router between a network of our shading and a network of many looks (session 20).
 
     .venv/bin/python benchmarks/bench_depth_route.py --secondary benchmarks/weights/depth_net_s13_ctrl.pt \
-        --calibrate out/ct/ph_default_s8 ... [--data LABEL=FOLDER ...] [--tau T] [--out benchmarks/results/depth_route.txt]
+        --calibrate out/ct/ph_default_s8 ... [--data LABEL=FOLDER ...] [--tau T] \
+        [--out benchmarks/results/depth_route.txt]
 
 For every frame (the view at the true pose) of each dataset: the shipped network's estimate (its four
 turns), the secondary's probe (its first element) and their distance (`models.depth_net.log_depth_distance`),

@@ -28,7 +28,7 @@ from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.sampling import LEVELS
 from bronchopt.eval.metrics import depth_similarity, scale_invariant_log
 from bronchopt.images import rgb_to_tensor
-from bronchopt.models.depth_net import DepthFallback, load_depth_estimator
+from bronchopt.models.depth_net import DepthFallback, DepthRouter, load_depth_estimator
 from bronchopt.render.sensor import fov_mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -65,8 +65,12 @@ def scores(est, root: Path, fov: float | None) -> dict[str, list[float]]:
 
 
 def estimator_of(spec: str):
-    """A depth network file (four turns, the shipped TTA), or `fallback:PRIMARY:FALLBACK:TAU`
-    (`models.depth_net.DepthFallback` of two such networks; session 13)."""
+    """A depth network file (four turns, the shipped TTA), `fallback:PRIMARY:FALLBACK:TAU`
+    (`models.depth_net.DepthFallback` of two such networks; session 13) or `route:PRIMARY:SECONDARY:TAU`
+    (`models.depth_net.DepthRouter`; session 20)."""
+    if spec.startswith("route:"):
+        _, primary, secondary, tau = spec.split(":")
+        return DepthRouter(load_depth_estimator(primary), load_depth_estimator(secondary), float(tau))
     if spec.startswith("fallback:"):
         _, primary, fallback, tau = spec.split(":")
         return DepthFallback(load_depth_estimator(primary), load_depth_estimator(fallback), float(tau))
@@ -76,7 +80,7 @@ def estimator_of(spec: str):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--nets", nargs="+", required=True, metavar="NAME=FILE",
-                    help="FILE: a depth_net.pt, or fallback:PRIMARY.pt:FALLBACK.pt:TAU")
+                    help="FILE: a depth_net.pt, fallback:PRIMARY.pt:FALLBACK.pt:TAU or route:PRIMARY.pt:SECONDARY.pt:TAU")
     ap.add_argument("--data", nargs="+", required=True, metavar="LABEL=FOLDER")
     ap.add_argument("--fov", nargs="*", default=["fiberscope=0.78"], metavar="LABEL_PART=RADIUS")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "weights_depth.txt")

@@ -16,7 +16,10 @@ copies with a noisy boundary and on ringed, oval large airways, as real segmenta
 (BENCHMARKS.md "Session 10: phantom tracheas with cartilage rings"). `DepthEnsemble` averages several
 networks over their own turns, for candidates (`depth_ensemble`); sessions 9 and 10 shipped one.
 `DepthFallback` keeps one network's estimate unless its turns disagree (`disagreement`) and uses a
-second network there; a candidate since session 13, not shipped.
+second network there; a candidate since session 13, not shipped. `DepthRouter` keeps it unless a
+one-pass probe of a second network reads the frame differently (`log_depth_distance`); a candidate since
+session 20, not shipped: it halves the registration error on randomised-look phantoms but makes more
+pairs worse than the tracked pose there, all on frames with a field-of-view mask.
 Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in
 (bilinear, antialiased; a non-square frame is stretched) and the log-depth resized back. The network
 predicts log-depth up to a shift; the estimator removes each image's mean log-depth and returns `exp`,
@@ -341,8 +344,8 @@ class DepthRouter:
     two estimates lie more than `max_distance` apart (`log_depth_distance`), the frame is estimated by
     `secondary` with all its elements instead. On our shading the two networks agree, and the frame gets
     the primary's estimate exactly; on a look the primary never saw they part, and the secondary, which
-    saw many, reads it (BENCHMARKS.md "Session 20"). Costs the primary's elements plus one, and the
-    secondary's other elements where it routes.
+    saw many, reads it (BENCHMARKS.md "Session 20", where it failed its rule). Costs the primary's
+    elements plus one, and the secondary's other elements where it routes.
 
     Args:
         primary: a `DepthNetEstimator`.

@@ -221,5 +221,6 @@ def test_a_router_reads_with_the_secondary_only_where_the_two_networks_part():
     assert torch.allclose(DepthRouter(primary, secondary, 0.0)(rgb), secondary(rgb), atol=1e-5)
     with pytest.raises(ValueError):
         DepthRouter(primary, secondary, -1.0)
+    other_size = DepthNetEstimator(DepthNet(DepthNetConfig(size=64, channels=(4, 8, 8), head_channels=4)))
     with pytest.raises(ValueError):
-        DepthRouter(primary, DepthNetEstimator(DepthNet(DepthNetConfig(size=64, channels=(4, 8, 8), head_channels=4))), 1.0)
+        DepthRouter(primary, other_size, 1.0)
