@@ -288,7 +288,22 @@ def disagreement(z: torch.Tensor) -> torch.Tensor:
     return z.var(0).mean(dim=(-2, -1))
 
 
-class DepthFallback:
+class _ReadsWithPrimary:
+    """An estimator that answers for its `primary` `DepthNetEstimator`: its test-time augmentation (the
+    count provenance records) and its device."""
+
+    primary: DepthNetEstimator
+
+    @property
+    def tta(self) -> int:
+        return self.primary.tta
+
+    @property
+    def device(self) -> torch.device:
+        return self.primary.device
+
+
+class DepthFallback(_ReadsWithPrimary):
     """A `DepthEstimator` that keeps `primary`'s estimate of an image unless the primary's test-time
     elements disagree on it by more than `max_disagreement` (`disagreement`); such an image is estimated
     by `fallback` instead. With a primary trained on our shading and a fallback trained on many looks,
@@ -307,14 +322,6 @@ class DepthFallback:
         if not max_disagreement >= 0:
             raise ValueError(f"max_disagreement must be >= 0, got {max_disagreement!r}")
         self.primary, self.fallback, self.max_disagreement = primary, fallback, float(max_disagreement)
-
-    @property
-    def tta(self) -> int:
-        return self.primary.tta
-
-    @property
-    def device(self) -> torch.device:
-        return self.primary.device
 
     @torch.no_grad()
     def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -338,7 +345,7 @@ def log_depth_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (d - d.mean(dim=(-2, -1), keepdim=True)).pow(2).mean(dim=(-2, -1))
 
 
-class DepthRouter:
+class DepthRouter(_ReadsWithPrimary):
     """A `DepthEstimator` that reads a frame with `primary` (a network of our shading) unless a probe of
     `secondary` (a network of many looks, its first test-time element) reads it differently: where the
     two estimates lie more than `max_distance` apart (`log_depth_distance`), the frame is estimated by
@@ -360,14 +367,6 @@ class DepthRouter:
         if not max_distance >= 0:
             raise ValueError(f"max_distance must be >= 0, got {max_distance!r}")
         self.primary, self.secondary, self.max_distance = primary, secondary, float(max_distance)
-
-    @property
-    def tta(self) -> int:
-        return self.primary.tta
-
-    @property
-    def device(self) -> torch.device:
-        return self.primary.device
 
     @torch.no_grad()
     def route(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

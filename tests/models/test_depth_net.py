@@ -224,3 +224,27 @@ def test_a_router_reads_with_the_secondary_only_where_the_two_networks_part():
     other_size = DepthNetEstimator(DepthNet(DepthNetConfig(size=64, channels=(4, 8, 8), head_channels=4)))
     with pytest.raises(ValueError):
         DepthRouter(primary, other_size, 1.0)
+
+
+def test_candidates_build_the_router_from_the_environment(monkeypatch):
+    """`BRONCHOPT_DEPTH_ROUTER=PATH:TAU` (benchmarks/candidates.py, session 20's judge) is a router from
+    the shipped network to PATH at that threshold, both over the four quarter turns."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from bronchopt.models.depth_net import DepthRouter
+
+    bench = Path(__file__).resolve().parents[2] / "benchmarks"
+    monkeypatch.syspath_prepend(str(bench))
+    spec = importlib.util.spec_from_file_location("candidates_under_test", bench / "candidates.py")
+    candidates = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(candidates)
+    monkeypatch.setenv("BRONCHOPT_DEPTH_ROUTER", f"{SHIPPED_CHECKPOINT}:0.25")
+    est = candidates._estimator()
+    assert isinstance(est, DepthRouter) and est.max_distance == 0.25
+    assert est.primary.elements == est.secondary.elements == (0, 1, 2, 3)
+    # the secondary is the network at PATH (here the shipped file itself)
+    a, b = est.primary.net.state_dict(), est.secondary.net.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert "candidates_under_test" not in sys.modules
