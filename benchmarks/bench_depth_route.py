@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bronchopt.models.depth_net import DepthNetEstimator, DepthRouter, load_depth_net, log_depth_distance
+from bronchopt.models.depth_net import DepthNetEstimator, DepthRouter, load_depth_net
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_depth_select import si_of, views  # noqa: E402
@@ -35,17 +35,15 @@ def frame_rows(router: DepthRouter, root: Path, distances_only: bool = False) ->
     """(N, 4) per frame: distance, SI primary, SI secondary (four turns), SI router (at `router.max_distance`);
     with `distances_only`, (N, 1): the distance alone (the primary and the probe, five passes a frame)."""
     rows = []
-    probe = DepthNetEstimator(router.secondary.net, elements=router.secondary.elements[:1])
     with torch.no_grad():
         for rgb, d_g in views(root):
-            za = router.primary.log_depth(rgb)
+            za, _, dist = router.distance(rgb)
             if distances_only:
-                rows.append([float(log_depth_distance(za, probe.log_depth(rgb))[0])])
+                rows.append([float(dist[0])])
                 continue
             zb = router.secondary.element_log_depths(rgb)
-            dist = float(log_depth_distance(za, zb[0])[0])
-            zr = zb.mean(0) if dist > router.max_distance else za  # what `DepthRouter.route` returns (tested)
-            rows.append([dist, si_of(za[0], d_g), si_of(zb.mean(0)[0], d_g), si_of(zr[0], d_g)])
+            zr, _ = router.route(rgb)
+            rows.append([float(dist[0]), si_of(za[0], d_g), si_of(zb.mean(0)[0], d_g), si_of(zr[0], d_g)])
     return np.array(rows)
 
 

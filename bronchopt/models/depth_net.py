@@ -367,20 +367,28 @@ class DepthRouter(_ReadsWithPrimary):
         if not max_distance >= 0:
             raise ValueError(f"max_distance must be >= 0, got {max_distance!r}")
         self.primary, self.secondary, self.max_distance = primary, secondary, float(max_distance)
+        first, rest = secondary.elements[:1], secondary.elements[1:]
+        self._probe = DepthNetEstimator(secondary.net, elements=first)
+        self._rest = DepthNetEstimator(secondary.net, elements=rest) if rest else None
+
+    @torch.no_grad()
+    def distance(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """rgb: (B, 3, H, W) in [0, 1] -> (the primary's log-depth (B, h, w), the probe's (1, B, h, w), both
+        at the networks' size, and their `log_depth_distance` (B,))."""
+        z = self.primary.log_depth(rgb)
+        probe = self._probe.element_log_depths(rgb).to(z.device)
+        return z, probe, log_depth_distance(z, probe[0])
 
     @torch.no_grad()
     def route(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """rgb: (B, 3, H, W) in [0, 1] -> (log-depth (B, h, w) at the networks' size, routed (B,) bool:
         True where the secondary read the frame)."""
-        z = self.primary.log_depth(rgb)
-        first, rest = self.secondary.elements[:1], self.secondary.elements[1:]
-        probe = DepthNetEstimator(self.secondary.net, elements=first).element_log_depths(rgb)
-        away = log_depth_distance(z, probe[0].to(z.device)) > self.max_distance
+        z, probe, dist = self.distance(rgb)
+        away = dist > self.max_distance
         if away.any():
             zs = probe[:, away]
-            if rest:
-                more = DepthNetEstimator(self.secondary.net, elements=rest).element_log_depths(rgb[away.to(rgb.device)])
-                zs = torch.cat([zs, more])
+            if self._rest is not None:
+                zs = torch.cat([zs, self._rest.element_log_depths(rgb[away.to(rgb.device)]).to(z.device)])
             z = z.clone()
             z[away] = zs.mean(0).to(z.dtype)
         return z, away

@@ -230,7 +230,6 @@ def test_candidates_build_the_router_from_the_environment(monkeypatch):
     """`BRONCHOPT_DEPTH_ROUTER=PATH:TAU` (benchmarks/candidates.py, session 20's judge) is a router from
     the shipped network to PATH at that threshold, both over the four quarter turns."""
     import importlib.util
-    import sys
     from pathlib import Path
 
     from bronchopt.models.depth_net import DepthRouter
@@ -240,11 +239,17 @@ def test_candidates_build_the_router_from_the_environment(monkeypatch):
     spec = importlib.util.spec_from_file_location("candidates_under_test", bench / "candidates.py")
     candidates = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(candidates)
-    monkeypatch.setenv("BRONCHOPT_DEPTH_ROUTER", f"{SHIPPED_CHECKPOINT}:0.25")
+    other = bench / "weights" / "depth_net_s13_ctrl.pt"
+    monkeypatch.setenv("BRONCHOPT_DEPTH_ROUTER", f"{other}:0.25")
     est = candidates._estimator()
     assert isinstance(est, DepthRouter) and est.max_distance == 0.25
     assert est.primary.elements == est.secondary.elements == (0, 1, 2, 3)
-    # the secondary is the network at PATH (here the shipped file itself)
-    a, b = est.primary.net.state_dict(), est.secondary.net.state_dict()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert "candidates_under_test" not in sys.modules
+    # the primary is the shipped network and the secondary the one at PATH
+    from bronchopt.models.depth_net import load_depth_net
+
+    def same(net, ref):
+        a, b = net.state_dict(), ref.state_dict()
+        return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same(est.primary.net, load_depth_net(SHIPPED_CHECKPOINT)) and same(est.secondary.net, load_depth_net(other))
+    assert not same(est.primary.net, est.secondary.net)
