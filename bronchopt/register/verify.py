@@ -93,6 +93,12 @@ class VerifierConfig:
     `bronchopt` uses 0.01 (`PipelineConfig.verifier`; BENCHMARKS.md "Session 17")."""
     look_max_shading: float = 0.03
     """the shading term (`Verifier.gate_terms`) up to which a frame takes `look_max_score`."""
+    masked_max_score: float | None = None
+    """the evidence gate of a frame with a field-of-view mask (a black surround that
+    `images.detect_fov_mask` finds, whatever `fov`, or the frame's own `fov_mask` where it excludes a
+    pixel): the best candidate replaces the incumbent only if its depth fit is at most this, and no
+    other gate applies (the training look has no mask, so neither its gate nor the look-aware one was
+    chosen for such frames). None: off, a masked frame takes the gates of any other."""
     relative_gate: float | None = None
     """the evidence gate relative to the frame: the best candidate replaces the incumbent only if its
     depth fit is at most this share of the frame's own scale (the median coarse depth fit of the
@@ -143,19 +149,25 @@ class VerifierConfig:
             raise ValueError("max_score must be > 0 (inf: off)")
         if self.look_max_score is not None and not (self.look_max_score > 0 and self.look_max_shading >= 0):
             raise ValueError("look_max_score must be > 0 (None: off) and look_max_shading >= 0")
+        if self.masked_max_score is not None and not self.masked_max_score > 0:
+            raise ValueError("masked_max_score must be > 0 (None: off)")
         if self.case_gate is not None and not self.case_gate > 0:
             raise ValueError("case_gate must be > 0 (None: off)")
         if self.case_gate_views < 1 or not 0.0 <= self.case_gate_quantile <= 1.0:
             raise ValueError("case_gate_views must be >= 1 and case_gate_quantile in [0, 1]")
         check_literals(self)
 
-    def passes_gates(self, fit, term, max_score: float | None = None):
+    def passes_gates(self, fit, term, max_score: float | None = None, masked: bool = False):
         """Whether the evidence gates pass a pose whose depth fit is `fit` and whose unweighted shading
         term is `term` (scalars or (N,) arrays; `Verifier.gate_terms`): the fit is at most `max_score`
         (None: this config's; a `Verifier` passes the gate in force), or the look-aware gate's
-        `look_max_score` with a term at most `look_max_shading`. NaN passes nothing. The relative gate,
-        which needs the frame's scale, is `Verifier.decide`'s own. Returns bool or (N,) bool."""
+        `look_max_score` with a term at most `look_max_shading`. On a `masked` frame (`Verifier.masked`),
+        with `masked_max_score` set, the fit is at most that instead. NaN passes nothing. The relative
+        gate, which needs the frame's scale, is `Verifier.decide`'s own. Returns bool or (N,) bool."""
         fit, term = np.asarray(fit, dtype=np.float64), np.asarray(term, dtype=np.float64)
+        if masked and self.masked_max_score is not None:
+            ok = fit <= self.masked_max_score
+            return ok if ok.ndim else bool(ok)
         ok = fit <= (self.max_score if max_score is None else max_score)
         if self.look_max_score is not None:
             ok = ok | ((fit <= self.look_max_score) & (term <= self.look_max_shading))
@@ -355,6 +367,18 @@ class Verifier:
             memo["usable"] = self._usable(evidence)
         return memo["usable"]
 
+    def masked(self, evidence: Evidence) -> bool:
+        """Whether the frame has a field-of-view mask: its evidence's `mask` excludes a pixel, or
+        `images.detect_fov_mask` finds a black surround in its RGB (whatever `fov`). Checked once per
+        evidence. What `VerifierConfig.masked_max_score` gates."""
+        memo = self._memo_of(evidence)
+        if "masked" not in memo:
+            if evidence.mask is not None:
+                memo["masked"] = not bool(np.all(evidence.mask))
+            else:
+                memo["masked"] = evidence.rgb is not None and detect_fov_mask(evidence.rgb) is not None
+        return memo["masked"]
+
     def _usable(self, evidence: Evidence) -> bool:
         d = np.asarray(evidence.depth, dtype=np.float64)
         if not (np.isfinite(d) & (d > 0)).any():
@@ -401,12 +425,13 @@ class Verifier:
         if best == 0 or gain < self.config.min_gain:
             return Decision(0, C[0].copy(), scores, 0.0)
         # the gates judge the depth's fit alone (the score itself when no term is added)
-        if self.config.look_max_score is not None:
+        masked = self.config.masked_max_score is not None and self.masked(evidence)
+        if self.config.look_max_score is not None and not masked:
             fit, term = self.gate_terms(C[best], evidence, camera)
         else:
             fit = scores[best] if not self._extra_terms else self.depth_fit(C[best], evidence, camera)
             term = np.inf
-        if (not self.config.passes_gates(fit, term, self.max_score)
+        if (not self.config.passes_gates(fit, term, self.max_score, masked)
                 or (relative and not fit <= self.config.relative_gate * scale)):
             return Decision(0, C[0].copy(), scores, 0.0)
         return Decision(best, C[best].copy(), scores, float(1.0 - np.exp(-gain / self.config.noise)))
