@@ -14,7 +14,9 @@ its own dihedral elements, e.g. `a.pt:0,2+b.pt:1,3`; an empty PATH is the shippe
 `benchmarks/weights/depth_net_s5_ct3.pt`, before); `BRONCHOPT_DEPTH_FALLBACK`: instead, `PATH:TAU`, a `DepthFallback` from the shipped estimator to
 the network PATH (its own four turns) where the shipped one's turns disagree by more than TAU; `BRONCHOPT_DEPTH_ROUTER`:
 instead, `PATH:TAU`, a `DepthRouter` from the shipped network (four turns) to the network PATH (four turns)
-where a one-pass probe of PATH lies more than SI TAU from the shipped estimate (session 20); `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
+where a one-pass probe of PATH lies more than SI TAU from the shipped estimate (session 20), with
+`BRONCHOPT_DEPTH_ROUTER_KEEP_MASKED=1` keeping the shipped estimate on frames with a field-of-view mask
+(session 21); `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_VERIFIER`: JSON
 `VerifierConfig` fields (after the others), e.g. `{"shading": 0.3}`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the
@@ -78,7 +80,8 @@ def _estimator():
     router = os.environ.get("BRONCHOPT_DEPTH_ROUTER")
     if router:
         path, _, tau = router.rpartition(":")
-        return DepthRouter(load_depth_estimator(None, 4), load_depth_estimator(path, 4), float(tau))
+        keep = os.environ.get("BRONCHOPT_DEPTH_ROUTER_KEEP_MASKED", "0") == "1"
+        return DepthRouter(load_depth_estimator(None, 4), load_depth_estimator(path, 4), float(tau), keep_masked=keep)
     if fallback:
         path, _, tau = fallback.rpartition(":")
         primary = load_depth_estimator(None)

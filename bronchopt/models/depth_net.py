@@ -53,7 +53,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import from_dict
-from bronchopt.images import dihedral, dihedral_inverse, resize_map, resize_rgb
+from bronchopt.images import detect_fov_mask, dihedral, dihedral_inverse, resize_map, resize_rgb, rgb_to_uint8
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
@@ -68,6 +68,7 @@ __all__ = [
     "DepthRouter",
     "disagreement",
     "log_depth_distance",
+    "has_fov_mask",
     "load_depth_estimator",
     "save_depth_net",
     "parameter_count",
@@ -358,15 +359,22 @@ class DepthRouter(_ReadsWithPrimary):
         primary: a `DepthNetEstimator`.
         secondary: a `DepthNetEstimator` of the same input size.
         max_distance: the largest distance at which the primary is kept (>= 0).
+        keep_masked: a frame with a field-of-view mask (the black surround `images.detect_fov_mask`
+            finds) keeps the primary's estimate whatever the distance. The secondary reads such frames
+            far better, but no evidence gate found on phantoms tells its good poses there from its bad
+            ones, while the primary's poor estimate there makes the shipped gate keep `T_init`
+            (BENCHMARKS.md "Session 21").
     """
 
-    def __init__(self, primary: DepthNetEstimator, secondary: DepthNetEstimator, max_distance: float) -> None:
+    def __init__(self, primary: DepthNetEstimator, secondary: DepthNetEstimator, max_distance: float,
+                 keep_masked: bool = False) -> None:
         if primary.net.config.size != secondary.net.config.size:
             raise ValueError(f"a DepthRouter's networks need one input size, got {primary.net.config.size} "
                              f"and {secondary.net.config.size}")
         if not max_distance >= 0:
             raise ValueError(f"max_distance must be >= 0, got {max_distance!r}")
         self.primary, self.secondary, self.max_distance = primary, secondary, float(max_distance)
+        self.keep_masked = bool(keep_masked)
         first, rest = secondary.elements[:1], secondary.elements[1:]
         self._probe = DepthNetEstimator(secondary.net, elements=first)
         self._rest = DepthNetEstimator(secondary.net, elements=rest) if rest else None
@@ -385,6 +393,8 @@ class DepthRouter(_ReadsWithPrimary):
         True where the secondary read the frame)."""
         z, probe, dist = self.distance(rgb)
         away = dist > self.max_distance
+        if self.keep_masked and away.any():
+            away = away & ~has_fov_mask(rgb).to(away.device)
         if away.any():
             zs = probe[:, away]
             if self._rest is not None:
@@ -397,6 +407,12 @@ class DepthRouter(_ReadsWithPrimary):
     def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
         """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
         return _relative_depth(self.route(rgb)[0], rgb)
+
+
+def has_fov_mask(rgb: torch.Tensor) -> torch.Tensor:
+    """rgb: (B, 3, H, W) in [0, 1] -> (B,) bool: True where the frame shows a scope's field-of-view mask
+    (`images.detect_fov_mask` of its uint8 image, the verifier's own test)."""
+    return torch.tensor([detect_fov_mask(rgb_to_uint8(x)) is not None for x in rgb], dtype=torch.bool)
 
 
 def _check_rgb(rgb: torch.Tensor) -> None:

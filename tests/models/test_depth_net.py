@@ -226,6 +226,26 @@ def test_a_router_reads_with_the_secondary_only_where_the_two_networks_part():
         DepthRouter(primary, other_size, 1.0)
 
 
+def test_a_router_that_keeps_masked_frames_reads_them_with_the_primary():
+    """`keep_masked`: a frame with a scope's black surround keeps the primary's estimate, however far
+    the two networks part; other frames are routed as before."""
+    from bronchopt.images import fov_disc, rgb_to_tensor
+    from bronchopt.models.depth_net import DepthRouter, has_fov_mask
+
+    torch.manual_seed(1)
+    primary = DepthNetEstimator(DepthNet(SMALL).eval(), tta=4)
+    secondary = DepthNetEstimator(DepthNet(SMALL).eval(), tta=4)
+    frames = (torch.rand(2, 32, 32, 3) * 200 + 40).to(torch.uint8).numpy()  # no black pixel
+    frames[1][~fov_disc(32, 32, 15.5, 15.5, 14.0)] = 0  # the second shows a fiberscope's mask
+    rgb = torch.stack([rgb_to_tensor(f) for f in frames])
+    assert has_fov_mask(rgb).tolist() == [False, True]
+    everywhere = DepthRouter(primary, secondary, 0.0)  # every frame the networks read apart is routed
+    keeping = DepthRouter(primary, secondary, 0.0, keep_masked=True)
+    assert everywhere.route(rgb)[1].tolist() == [True, True] and keeping.route(rgb)[1].tolist() == [True, False]
+    d = keeping(rgb)
+    assert torch.allclose(d[1], primary(rgb[1:])[0], atol=1e-6) and torch.allclose(d[0], everywhere(rgb)[0], atol=1e-6)
+
+
 def test_candidates_build_the_router_from_the_environment(monkeypatch):
     """`BRONCHOPT_DEPTH_ROUTER=PATH:TAU` (benchmarks/candidates.py, session 20's judge) is a router from
     the shipped network to PATH at that threshold, both over the four quarter turns."""
@@ -242,7 +262,9 @@ def test_candidates_build_the_router_from_the_environment(monkeypatch):
     other = bench / "weights" / "depth_net_s13_ctrl.pt"
     monkeypatch.setenv("BRONCHOPT_DEPTH_ROUTER", f"{other}:0.25")
     est = candidates._estimator()
-    assert isinstance(est, DepthRouter) and est.max_distance == 0.25
+    assert isinstance(est, DepthRouter) and est.max_distance == 0.25 and not est.keep_masked
+    monkeypatch.setenv("BRONCHOPT_DEPTH_ROUTER_KEEP_MASKED", "1")
+    assert candidates._estimator().keep_masked
     assert est.primary.elements == est.secondary.elements == (0, 1, 2, 3)
     # the primary is the shipped network and the secondary the one at PATH
     from bronchopt.models.depth_net import load_depth_net
