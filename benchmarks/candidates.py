@@ -108,7 +108,8 @@ def diffrend_best() -> DiffRendMethod:
 
 def bronchopt() -> pipeline.BronchOptPipeline:
     """`bronchopt` with the environment's encoder / pose-head folder, depth network and gate (see the
-    module docstring). Before session 13 it ignored the depth variables."""
+    module docstring). Before session 13 it ignored the depth variables; without one it reads depth as
+    the shipped `bronchopt` does (since session 21 the router, `models.depth_net.load_looks_router`)."""
     weights = Path(os.environ.get("BRONCHOPT_WEIGHTS_DIR") or WEIGHTS_DIR)
     steps = os.environ.get("BRONCHOPT_POSE_STEPS")
     changes = json.loads(os.environ.get("BRONCHOPT_PIPELINE") or "{}")

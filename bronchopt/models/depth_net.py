@@ -70,13 +70,20 @@ __all__ = [
     "log_depth_distance",
     "has_fov_mask",
     "load_depth_estimator",
+    "load_looks_router",
     "save_depth_net",
     "parameter_count",
     "SHIPPED_CHECKPOINT",
+    "LOOKS_CHECKPOINT",
+    "LOOKS_ROUTE_DISTANCE",
     "CHECKPOINT_FORMAT",
 ]
 
 SHIPPED_CHECKPOINT = WEIGHTS_DIR / "depth_net.pt"
+LOOKS_CHECKPOINT = WEIGHTS_DIR / "depth_net_looks.pt"
+"""The network of many looks: the shipped network fine-tuned on the training look and the randomised
+one (session 13's ctrl; `depth_net_looks.json` holds its training record). `bronchopt` routes frames
+the shipped network reads unlike it to this one (`load_looks_router`)."""
 CHECKPOINT_FORMAT = "bronchopt-depth-net/1"
 
 
@@ -413,6 +420,23 @@ def has_fov_mask(rgb: torch.Tensor) -> torch.Tensor:
     """rgb: (B, 3, H, W) in [0, 1] -> (B,) bool: True where the frame shows a scope's field-of-view mask
     (`images.detect_fov_mask` of its uint8 image, the verifier's own test)."""
     return torch.tensor([detect_fov_mask(rgb_to_uint8(x)) is not None for x in rgb], dtype=torch.bool)
+
+
+LOOKS_ROUTE_DISTANCE = 0.021619725208729585
+"""The `DepthRouter` threshold of `load_looks_router`: the 99th percentile of the distance between the
+shipped network and the probe of the many-looks network over 3,840 training-look phantom frames
+(`benchmarks/bench_depth_route.py --calibrate`; BENCHMARKS.md "Session 20, rule 2"), so that about 1 %
+of such frames take the many-looks network."""
+
+
+def load_looks_router(tta: int | None = None) -> DepthRouter:
+    """`bronchopt`'s depth estimator: a `DepthRouter` from the shipped network (`SHIPPED_CHECKPOINT`)
+    to the many-looks network (`LOOKS_CHECKPOINT`) at `LOOKS_ROUTE_DISTANCE`, each with `tta` elements
+    (None: `DEFAULT_TTA`), keeping the shipped network on frames with a field-of-view mask
+    (`keep_masked`). On the training look it is the shipped network on 99 % of frames; on another
+    look without a mask it reads the frame with the network that saw many (BENCHMARKS.md "Session 21")."""
+    return DepthRouter(load_depth_estimator(None, tta), load_depth_estimator(LOOKS_CHECKPOINT, tta), LOOKS_ROUTE_DISTANCE,
+                       keep_masked=True)
 
 
 def _check_rgb(rgb: torch.Tensor) -> None:

@@ -54,21 +54,29 @@ class DepthSource:
     Args:
         kind: `estimate` or `oracle`.
         estimator: the depth estimator to use; None loads the packaged one on first use.
+        packaged: which packaged estimator that is: `shading`, the shipped network
+            (`load_depth_estimator()`); `looks`, the router to the many-looks network
+            (`load_looks_router()`, `bronchopt`'s since session 21).
     """
 
-    def __init__(self, kind: Literal["estimate", "oracle"] = "estimate", estimator: DepthEstimator | None = None) -> None:
+    def __init__(self, kind: Literal["estimate", "oracle"] = "estimate", estimator: DepthEstimator | None = None,
+                 packaged: Literal["shading", "looks"] = "shading") -> None:
         if kind not in ("estimate", "oracle"):
             raise ValueError(f"depth must be 'estimate' or 'oracle', got {kind!r}")
+        if packaged not in ("shading", "looks"):
+            raise ValueError(f"packaged must be 'shading' or 'looks', got {packaged!r}")
         self.kind = kind
+        self.packaged = packaged
         self._estimator = estimator
         self._loaded_shipped = False
 
     def weights(self) -> list[str]:
         """The weight files this source loads (the packaged estimator's, unless given an estimator)."""
-        from bronchopt.models.depth_net import SHIPPED_CHECKPOINT
+        from bronchopt.models.depth_net import LOOKS_CHECKPOINT, SHIPPED_CHECKPOINT
 
         shipped = self.kind == "estimate" and (self._estimator is None or self._loaded_shipped)
-        return [str(SHIPPED_CHECKPOINT)] if shipped else []
+        files = [SHIPPED_CHECKPOINT] + ([LOOKS_CHECKPOINT] if self.packaged == "looks" else [])
+        return [str(f) for f in files] if shipped else []
 
     def tta(self) -> int | None:
         """The estimator's test-time augmentation (`models.depth_net.TTA_ELEMENTS`), for provenance:
@@ -89,9 +97,9 @@ class DepthSource:
                 raise ValueError("an oracle method needs the frame's true depth (frame.true_depth is None)")
             return frame.true_depth
         if self._estimator is None:
-            from bronchopt.models.depth_net import load_depth_estimator
+            from bronchopt.models.depth_net import load_depth_estimator, load_looks_router
 
-            self._estimator = load_depth_estimator()
+            self._estimator = load_looks_router() if self.packaged == "looks" else load_depth_estimator()
             self._loaded_shipped = True
         rgb = rgb_to_tensor(frame.rgb)[None]
         with torch.inference_mode():  # a few per cent faster than no_grad alone

@@ -123,6 +123,10 @@ class PipelineConfig:
         refine: run the refiner after the pose head each round (the "D" of Table 3).
         refiner: the refiner's settings (j = its steps); default `pipeline_refiner()`.
         depth: the refiner's and verifier's evidence: the `estimate` from the frame, or the `oracle` true depth.
+        depth_net: the packaged estimator of `estimate` when the pipeline is given none
+            (`register.diffrend.DepthSource`): `looks`, the router from the shipped network to the
+            many-looks one (`models.depth_net.load_looks_router`; since session 21, BENCHMARKS.md
+            "Session 21"); `shading`, the shipped network alone (the paper's loop, `paper()`).
         hypotheses: the anatomy-aware hypotheses joining the refiner's starts in the first round (None: off).
         verifier: the verifier's settings (default `pipeline_verifier()`: with the shading term and the
             look-aware gate; the paper's loop keeps `VerifierConfig()`, without either).
@@ -158,6 +162,7 @@ class PipelineConfig:
     refine: bool = True
     refiner: RefinerConfig = field(default_factory=pipeline_refiner)
     depth: Literal["estimate", "oracle"] = "estimate"
+    depth_net: Literal["shading", "looks"] = "looks"
     hypotheses: HypothesisConfig | None = field(default_factory=HypothesisConfig)
     verifier: VerifierConfig = field(default_factory=pipeline_verifier)
     anchor: Literal["head", "current"] = "head"
@@ -174,7 +179,7 @@ class PipelineConfig:
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
         base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None,
-                    anchor="head", other_start=False, verifier=VerifierConfig(), polish=None)
+                    anchor="head", other_start=False, verifier=VerifierConfig(), polish=None, depth_net="shading")
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
@@ -202,7 +207,7 @@ class BronchOptPipeline:
         self.size = size
         self.config = config
         self.needs_true_depth = config.depth == "oracle"
-        self.depth = DepthSource(config.depth, estimator)
+        self.depth = DepthSource(config.depth, estimator, packaged=config.depth_net)
         self._weights = list(weights or [])
         self._parts: dict[str, CaseParts] = {}
         self._beside: ThreadPoolExecutor | None = None  # `PipelineConfig.overlap`

@@ -98,7 +98,9 @@ class VerifierConfig:
     `images.detect_fov_mask` finds, whatever `fov`, or the frame's own `fov_mask` where it excludes a
     pixel): the best candidate replaces the incumbent only if its depth fit is at most this, and no
     other gate applies (the training look has no mask, so neither its gate nor the look-aware one was
-    chosen for such frames). None: off, a masked frame takes the gates of any other."""
+    chosen for such frames). None: off, a masked frame takes the gates of any other. Off everywhere:
+    with the depth router it was judged at 0.001 and let 4 of 350 masked randomised-look phantom pairs
+    be made worse, one pair over its rule's bound (BENCHMARKS.md "Session 21", rule 3)."""
     relative_gate: float | None = None
     """the evidence gate relative to the frame: the best candidate replaces the incumbent only if its
     depth fit is at most this share of the frame's own scale (the median coarse depth fit of the

@@ -54,7 +54,8 @@ from bronchopt import fileio
 from bronchopt.errors import InputError
 from bronchopt.geometry.camera import DEFAULT_CAMERA
 
-__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "build_phantom_data", "add_train_all_parser", "SHIPPED_NAMES", "STAGES"]
+__all__ = ["TrainAllPreset", "TRAIN_ALL_PRESETS", "train_all", "build_phantom_data", "add_train_all_parser", "SHIPPED_NAMES", "FINE_TUNED_NAMES",
+           "STAGES"]
 
 # the stages in the order they run
 STAGES = ("data", "depth", "encoder", "encoder_untuned", "offsetnet", "pose", "pose_mlp", "pose_untuned",
@@ -70,6 +71,13 @@ SHIPPED_NAMES = {
     "runs/pose_mlp/pose_net.pt": "pose_mlp.pt",
     "runs/pose_untuned/pose_net.pt": "pose_net_untuned.pt",
     "runs/pose_mlp_untuned/pose_net.pt": "pose_mlp_untuned.pt",
+}
+
+# weights shipped beside the exports that `train all` does not make: each is an export fine-tuned
+# further by `bronchopt train depth --init`, with its training record (the `.json` beside it)
+FINE_TUNED_NAMES = {
+    "depth_net_looks.pt": "depth_net.pt fine-tuned on phantoms under the training and the randomised look "
+                          "(bronchopt/weights/depth_net_looks.json; BENCHMARKS.md 'Session 13', 'Session 21')",
 }
 
 

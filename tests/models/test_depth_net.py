@@ -275,3 +275,23 @@ def test_candidates_build_the_router_from_the_environment(monkeypatch):
 
     assert same(est.primary.net, load_depth_net(SHIPPED_CHECKPOINT)) and same(est.secondary.net, load_depth_net(other))
     assert not same(est.primary.net, est.secondary.net)
+
+
+def test_bronchopts_estimator_routes_from_the_shipped_network_to_the_many_looks_one():
+    """`load_looks_router` (the pipeline's packaged estimator since session 21): the shipped network and
+    `depth_net_looks.pt` (with its training record), both over the four quarter turns, at
+    `LOOKS_ROUTE_DISTANCE`; a random image is estimated as any estimate is."""
+    from bronchopt.models.depth_net import (LOOKS_CHECKPOINT, LOOKS_ROUTE_DISTANCE, DepthRouter, load_depth_net,
+                                            load_looks_router)
+
+    assert LOOKS_CHECKPOINT.is_file() and LOOKS_CHECKPOINT.with_suffix(".json").is_file()
+    router = load_looks_router()
+    assert isinstance(router, DepthRouter) and router.max_distance == LOOKS_ROUTE_DISTANCE
+    assert router.primary.elements == router.secondary.elements == (0, 1, 2, 3)
+    for net, path in ((router.primary.net, SHIPPED_CHECKPOINT), (router.secondary.net, LOOKS_CHECKPOINT)):
+        ref = load_depth_net(path).state_dict()
+        assert all(torch.equal(v, ref[k]) for k, v in net.state_dict().items())
+    assert not torch.equal(next(router.primary.net.parameters()), next(router.secondary.net.parameters()))
+    d = router(torch.rand(2, 3, 64, 64))
+    assert d.shape == (2, 64, 64) and (d > 0).all() and torch.isfinite(d).all()
+    assert load_looks_router(tta=1).primary.elements == (0,)

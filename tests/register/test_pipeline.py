@@ -281,3 +281,32 @@ def test_shipped_poseopt_methods_take_two_head_steps_and_the_mlp_its_single_shot
     _, mlp = _random("mlp")
     monkeypatch.setattr(head_mod, "load_pose_head", lambda path: (mlp, 32))
     assert shipped_pipeline(head="mlp", refine=False).config.pose_steps is None
+
+
+def test_only_the_pipeline_reads_depth_with_the_router():
+    """Since session 21 the pipeline methods (`bronchopt` and its Table-3 rows) estimate depth with the
+    router to the many-looks network, which keeps the shipped network on masked frames; `diffrend-best`,
+    the oracle, the paper's loop and the tracking refiner keep the shipped network alone."""
+    from bronchopt.models.depth_net import DepthRouter
+    from bronchopt.register.diffrend import variant
+    from bronchopt.register.pipeline import variant as pipeline_variant
+    from bronchopt.register.tracking import track_refiner
+
+    for name in ("bronchopt", "bronchopt-mlp-diffrend", "bronchopt-untuned-no-diffrend"):
+        method = pipeline_variant(name)
+        assert method.config.depth_net == "looks" and method.depth.packaged == "looks"
+    assert PipelineConfig.paper().depth_net == "shading"
+    for other in (variant("diffrend-best"), variant("diffrend-oracle"), track_refiner()):
+        assert other.depth.packaged == "shading"
+    with pytest.raises(ValueError):
+        PipelineConfig(depth_net="other")
+    # the estimator it loads on first use
+    from bronchopt.register.diffrend import DepthSource
+
+    source = DepthSource("estimate", packaged="looks")
+    frame = Frame(case="c", frame_id=0, rgb=np.full((40, 40, 3), 120, np.uint8))
+    d = source(frame, DEFAULT_CAMERA.resized(40, 40))
+    assert isinstance(source._estimator, DepthRouter) and source._estimator.keep_masked
+    assert d.shape == (40, 40) and bool((d > 0).all())
+    with pytest.raises(ValueError):
+        DepthSource("estimate", packaged="other")

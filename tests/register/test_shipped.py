@@ -10,13 +10,14 @@ from bronchopt.dataset.reader import load_dataset
 from bronchopt.dataset.writer import make_dataset
 from bronchopt.register.base import Frame, check_result, make_method
 from bronchopt.models.checkpoint import WEIGHTS_DIR as WEIGHTS
-from bronchopt.train.all import SHIPPED_NAMES
+from bronchopt.train.all import FINE_TUNED_NAMES, SHIPPED_NAMES
 
 
 def test_every_shipped_file_is_there_and_within_20_mb():
-    names = set(SHIPPED_NAMES.values())
+    names = set(SHIPPED_NAMES.values()) | set(FINE_TUNED_NAMES)
     sizes = {name: (WEIGHTS / name).stat().st_size for name in names}
     assert all(s > 10_000 for s in sizes.values())
+    assert all((WEIGHTS / name).with_suffix(".json").is_file() for name in FINE_TUNED_NAMES)  # its record
     # the budget counts every weight file the package carries
     assert set(sizes) == {p.name for p in WEIGHTS.glob("*.pt")}
     assert sum(sizes.values()) <= 20 * 2 ** 20

@@ -138,12 +138,12 @@ def test_every_builtin_method_describes_itself():
 
     assert make_method("bronchopt").describe()["config"]["depth_tta"] == DEFAULT_TTA
     assert make_method("diffrend-best").describe()["config"]["depth_tta"] == DEFAULT_TTA
-    # the shipped depth estimate's file is recorded
-    from bronchopt.models.depth_net import SHIPPED_CHECKPOINT
+    # the shipped depth estimate's files are recorded: the pipeline's router reads two networks
+    from bronchopt.models.depth_net import LOOKS_CHECKPOINT, SHIPPED_CHECKPOINT
 
-    files = [str(SHIPPED_CHECKPOINT)]
-    assert make_method("diffrend-best").describe()["weights"] == files
-    assert make_method("bronchopt").describe()["weights"][-len(files):] == files
+    assert make_method("diffrend-best").describe()["weights"] == [str(SHIPPED_CHECKPOINT)]
+    assert make_method("bronchopt").describe()["weights"][-2:] == [str(SHIPPED_CHECKPOINT), str(LOOKS_CHECKPOINT)]
+    assert make_method("bronchopt").describe()["config"]["depth_net"] == "looks"
     assert make_method("diffrend-oracle").describe()["config"]["depth_tta"] is None
 
 
