@@ -17,9 +17,12 @@ copies with a noisy boundary and on ringed, oval large airways, as real segmenta
 networks over their own turns, for candidates (`depth_ensemble`); sessions 9 and 10 shipped one.
 `DepthFallback` keeps one network's estimate unless its turns disagree (`disagreement`) and uses a
 second network there; a candidate since session 13, not shipped. `DepthRouter` keeps it unless a
-one-pass probe of a second network reads the frame differently (`log_depth_distance`); a candidate since
-session 20, not shipped: it halves the registration error on randomised-look phantoms but makes more
-pairs worse than the tracked pose there, all on frames with a field-of-view mask.
+one-pass probe of a second network reads the frame differently (`log_depth_distance`). Since session 21
+`bronchopt` (the pipeline methods, `register/pipeline.py`) reads depth with one, `load_looks_router`: the
+shipped network, and the many-looks network (`LOOKS_CHECKPOINT`) where the two part on a frame without
+a field-of-view mask; every other method keeps `load_depth_estimator()`. Routing masked frames too
+halved the randomised-look error but made more pairs worse than the tracked pose, on masked frames
+only (BENCHMARKS.md "Session 20", "Session 21").
 Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in
 (bilinear, antialiased; a non-square frame is stretched) and the log-depth resized back. The network
 predicts log-depth up to a shift; the estimator removes each image's mean log-depth and returns `exp`,
@@ -359,7 +362,8 @@ class DepthRouter(_ReadsWithPrimary):
     two estimates lie more than `max_distance` apart (`log_depth_distance`), the frame is estimated by
     `secondary` with all its elements instead. On our shading the two networks agree, and the frame gets
     the primary's estimate exactly; on a look the primary never saw they part, and the secondary, which
-    saw many, reads it (BENCHMARKS.md "Session 20", where it failed its rule). Costs the primary's
+    saw many, reads it (BENCHMARKS.md "Session 20", where it failed its rule, and "Session 21", where it
+passed with `keep_masked`). Costs the primary's
     elements plus one, and the secondary's other elements where it routes.
 
     Args:
