@@ -8,10 +8,8 @@ import numpy as np
 import pytest
 
 from bronchopt.images import fov_disc
-from bronchopt.register.refiner import Refiner
 from bronchopt.register.verify import Evidence, Verifier, VerifierConfig
-from tests.register.conftest import centerline_poses, true_depth
-from tests.register.test_verify_shading import _frame, _turned
+from tests.register.test_verify_look_gate import scene, setting  # noqa: F401 (fixtures)
 
 
 def _disc(rgb: np.ndarray) -> np.ndarray:
@@ -21,22 +19,16 @@ def _disc(rgb: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def scene(small_case, renderer):
-    return Refiner(renderer, small_case.sdf).scene
-
-
-@pytest.fixture(scope="module")
-def setting(small_case, renderer, camera):
-    T_gt = centerline_poses(small_case, n=1, seed=44)[0]
-    T_init = _turned(T_gt, [0.3])[0]
-    rgb = _frame(renderer, T_gt, camera)
+def masked_setting(setting):
+    """`test_verify_look_gate`'s frame, and the same frame behind a fiberscope's black surround."""
+    T_gt, T_init, rgb, depth = setting
     scoped = rgb.copy()
-    scoped[~_disc(rgb)] = 0  # a fiberscope's black surround
-    return T_gt, T_init, rgb, scoped, true_depth(renderer, T_gt, camera)
+    scoped[~_disc(rgb)] = 0
+    return T_gt, T_init, rgb, scoped, depth
 
 
-def test_a_black_surround_or_a_partial_mask_makes_a_frame_masked(scene, setting):
-    _, T_init, rgb, scoped, depth = setting
+def test_a_black_surround_or_a_partial_mask_makes_a_frame_masked(scene, masked_setting):
+    _, T_init, rgb, scoped, depth = masked_setting
     verifier = Verifier(scene)
     assert not verifier.masked(Evidence(depth, T_init, rgb))
     assert verifier.masked(Evidence(depth, T_init, scoped))  # detected whatever `fov`
@@ -55,8 +47,9 @@ def test_a_black_surround_or_a_partial_mask_makes_a_frame_masked(scene, setting)
     (0.008, 0.02, "plain", 0.002, True),    # the look-aware gate included
     (0.008, 0.05, "plain", 0.002, False),
 ])
-def test_the_masked_gate_decides_masked_frames_only(scene, camera, setting, monkeypatch, fit, term, frame, gate, moves):
-    T_gt, T_init, rgb, scoped, depth = setting
+def test_the_masked_gate_decides_masked_frames_only(scene, camera, masked_setting, monkeypatch, fit, term, frame,
+                                                     gate, moves):
+    T_gt, T_init, rgb, scoped, depth = masked_setting
     verifier = Verifier(scene, config=VerifierConfig(shading=0.3, look_max_score=0.01, masked_max_score=gate))
     monkeypatch.setattr(verifier, "gate_terms", lambda *a: (fit, term))
     monkeypatch.setattr(verifier, "depth_fit", lambda *a: fit)
