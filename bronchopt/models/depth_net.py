@@ -363,8 +363,8 @@ class DepthRouter(_ReadsWithPrimary):
     `secondary` with all its elements instead. On our shading the two networks agree, and the frame gets
     the primary's estimate exactly; on a look the primary never saw they part, and the secondary, which
     saw many, reads it (BENCHMARKS.md "Session 20", where it failed its rule, and "Session 21", where it
-passed with `keep_masked`). Costs the primary's
-    elements plus one, and the secondary's other elements where it routes.
+    passed with `keep_masked`). Costs the primary's elements plus one, and the secondary's other
+    elements where it routes.
 
     Args:
         primary: a `DepthNetEstimator`.
