@@ -269,9 +269,13 @@ def latency(ds, pairs, names: list[str], lines: list[str], poses: Path | None = 
             elif extra.startswith("keep"):  # the refiner's `keep_starts`, e.g. +keep1
                 method.config = replace(method.config, refiner=replace(method.config.refiner,
                                                                        keep_starts=int(extra[4:])))
+            elif extra == "ctr":  # the pipeline's depth from the shipped network alone (before session 21's router)
+                from bronchopt.register.diffrend import DepthSource
+
+                method.depth = DepthSource("estimate", packaged="shading")
             else:
                 raise SystemExit(f"unknown method suffix +{extra} (known: +overlap, +current, +head, +other, +noother, "
-                                 "+keepN, +stepsN, +shadingW, +screenS_K, +polishN, +polishNflat)")
+                                 "+keepN, +stepsN, +shadingW, +screenS_K, +polishN, +polishNflat, +ctr)")
         walls, stages, results = [], {}, []
         for i, pair in enumerate(pairs):
             case = ds.cases[pair.case]
