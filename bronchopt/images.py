@@ -157,6 +157,21 @@ def detect_fov_mask(rgb: np.ndarray, dark_level: float = 12.0, min_share: float 
     return ~outside
 
 
+def fill_outside(rgb: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """A frame `(H, W, 3) uint8` whose pixels outside the field of view `inside (H, W) bool` take the
+    colour of the nearest pixel inside it: (H, W, 3) uint8. A network trained on frames without a
+    black surround then sees none. A mask with no pixel inside leaves the frame as it is."""
+    from scipy import ndimage
+
+    inside = np.asarray(inside, dtype=bool)
+    if inside.shape != rgb.shape[:2]:
+        raise ValueError(f"the mask {inside.shape} and the frame {rgb.shape[:2]} differ in size")
+    if inside.all() or not inside.any():
+        return np.array(rgb, copy=True)
+    rows, cols = ndimage.distance_transform_edt(~inside, return_distances=False, return_indices=True)
+    return np.ascontiguousarray(rgb[rows, cols])
+
+
 def resize_mask(mask: np.ndarray | torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """A validity mask `(H, W)` bool at `size = (h, w)`: (h, w) bool, True where at least half of the
     output pixel's area is True."""

@@ -56,7 +56,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from bronchopt.config import from_dict
-from bronchopt.images import detect_fov_mask, dihedral, dihedral_inverse, resize_map, resize_rgb, rgb_to_uint8
+from bronchopt.images import (detect_fov_mask, dihedral, dihedral_inverse, fill_outside, resize_map, resize_rgb,
+                              rgb_to_tensor, rgb_to_uint8)
 from bronchopt.models.checkpoint import WEIGHTS_DIR, build_from_checkpoint, parameter_count, save_checkpoint
 
 __all__ = [
@@ -418,6 +419,34 @@ class DepthRouter(_ReadsWithPrimary):
     def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
         """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
         return _relative_depth(self.route(rgb)[0], rgb)
+
+
+class SurroundFilled(_ReadsWithPrimary):
+    """A `DepthEstimator` that reads a frame with a field-of-view mask (the black surround
+    `images.detect_fov_mask` finds) after filling the surround from the nearest pixel inside
+    (`images.fill_outside`), and any other frame as it is. The shipped network never saw a surround:
+    on masked randomised-look phantom frames filling it halved its error inside the field of view
+    (mean SI 0.115 -> 0.063), while the many-looks network, which saw masks, read them as well either
+    way (0.026; BENCHMARKS.md "Session 22"). `bronchopt`'s second reading of a masked frame
+    (`register.pipeline.PipelineConfig.masked`).
+
+    Args:
+        primary: a `DepthNetEstimator`.
+    """
+
+    def __init__(self, primary: DepthNetEstimator) -> None:
+        self.primary = primary
+
+    @torch.no_grad()
+    def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
+        """rgb: (B, 3, H, W) float in [0, 1] -> (B, H, W) positive relative depth, geometric mean 1 per image."""
+        _check_rgb(rgb)
+        frames = []
+        for x in rgb:
+            u8 = rgb_to_uint8(x)
+            inside = detect_fov_mask(u8)
+            frames.append(x if inside is None else rgb_to_tensor(fill_outside(u8, inside)).to(rgb))
+        return self.primary(torch.stack(frames))
 
 
 def has_fov_mask(rgb: torch.Tensor) -> torch.Tensor:

@@ -90,20 +90,24 @@ class DepthSource:
             return DEFAULT_TTA
         return getattr(self._estimator, "tta", None)
 
+    def estimator(self) -> DepthEstimator:
+        """The estimate's estimator: the one given, else the packaged one (loaded now, once)."""
+        if self._estimator is None:
+            from bronchopt.models.depth_net import load_depth_estimator, load_looks_router
+
+            self._estimator = load_looks_router() if self.packaged == "looks" else load_depth_estimator()
+            self._loaded_shipped = True
+        return self._estimator
+
     def __call__(self, frame: Frame, camera: Camera) -> np.ndarray | torch.Tensor:
         """`(H, W)` depth of `frame` for `camera` (relative for an estimate, mm for the oracle)."""
         if self.kind == "oracle":
             if frame.true_depth is None:
                 raise ValueError("an oracle method needs the frame's true depth (frame.true_depth is None)")
             return frame.true_depth
-        if self._estimator is None:
-            from bronchopt.models.depth_net import load_depth_estimator, load_looks_router
-
-            self._estimator = load_looks_router() if self.packaged == "looks" else load_depth_estimator()
-            self._loaded_shipped = True
         rgb = rgb_to_tensor(frame.rgb)[None]
         with torch.inference_mode():  # a few per cent faster than no_grad alone
-            d = self._estimator(rgb)[0].to(torch.float32)
+            d = self.estimator()(rgb)[0].to(torch.float32)
             d = resize_map(d[None], (camera.height, camera.width))[0]
         return d.clone()  # a normal tensor again: a refiner with autograd steps (Adam) may use it
 

@@ -67,7 +67,8 @@ from bronchopt.case import Case
 from bronchopt.config import check_literals
 from bronchopt.geometry.camera import Camera
 from bronchopt.models.checkpoint import WEIGHTS_DIR
-from bronchopt.images import depth_to_input, resize_rgb, rgb_to_input, rgb_to_tensor
+from bronchopt.geometry.se3 import rotation_angle, translation_distance
+from bronchopt.images import depth_to_input, detect_fov_mask, resize_rgb, rgb_to_input, rgb_to_tensor
 from bronchopt.models.encoder import BronchoEncoder
 from bronchopt.register.base import Frame, RegistrationResult, Timer
 from bronchopt.register.diffrend import CaseParts, DepthEstimator, DepthSource
@@ -155,6 +156,18 @@ class PipelineConfig:
             `bronchopt`'s errors from 0.337 mm / 0.0724 rad to 0.287 / 0.0591, and on 960 more the turns
             about points ahead and 12 steps lowered them from 0.269 / 0.0608 to 0.249 / 0.0555
             (BENCHMARKS.md "Session 18", "Session 19").
+        masked: what a frame with a field-of-view mask (a black surround, `images.detect_fov_mask`) gets
+            when the depth estimate is a `models.depth_net.DepthRouter` that keeps such frames for its
+            primary (`keep_masked`, as `bronchopt`'s packaged router does). `keep`: that estimate, which
+            the shipped network reads so poorly there that the evidence gate keeps `T_init`.
+            `consensus`: the frame is registered twice, with the router's reading as if it routed masked
+            frames too (the many-looks network) and with the primary's reading of the frame with its
+            surround filled (`models.depth_net.SurroundFilled`); the first pose is kept only when both
+            registrations moved and ended within `consensus_mm` and `consensus_rad` of each other, else
+            `T_init` (confidence 0). A masked frame costs up to two registrations. Since session 22
+            (BENCHMARKS.md "Session 22"). Other estimators, and the paper's loop, keep.
+        consensus_mm, consensus_rad: how far apart (mm, rad) the two registrations of `consensus` may
+            end (chosen on used phantom sets, session 22).
     """
 
     rounds: int = 1
@@ -169,17 +182,23 @@ class PipelineConfig:
     other_start: bool = True
     overlap: bool = False
     polish: PolishConfig | None = field(default_factory=PolishConfig)
+    masked: Literal["keep", "consensus"] = "consensus"
+    consensus_mm: float = 1.5
+    consensus_rad: float = 0.1
 
     def __post_init__(self) -> None:
         check_literals(self)
         if self.rounds < 1 or (self.pose_steps is not None and self.pose_steps < 0):
             raise ValueError("rounds must be >= 1 and pose_steps >= 0")
+        if not (self.consensus_mm >= 0 and self.consensus_rad >= 0):
+            raise ValueError("consensus_mm and consensus_rad must be >= 0 (mm, rad)")
 
     @classmethod
     def paper(cls, **overrides) -> "PipelineConfig":
         """The paper's loop: k = i = 3, the paper's refiner (Adam on 1 - MS-SSIM) for j = 3 steps."""
         base = dict(rounds=3, pose_steps=3, refine=True, refiner=RefinerConfig.paper(repeats=1), hypotheses=None,
-                    anchor="head", other_start=False, verifier=VerifierConfig(), polish=None, depth_net="shading")
+                    anchor="head", other_start=False, verifier=VerifierConfig(), polish=None, depth_net="shading",
+                    masked="keep")
         return cls(**{**base, **overrides})
 
     def with_(self, **changes) -> "PipelineConfig":
@@ -211,6 +230,7 @@ class BronchOptPipeline:
         self._weights = list(weights or [])
         self._parts: dict[str, CaseParts] = {}
         self._beside: ThreadPoolExecutor | None = None  # `PipelineConfig.overlap`
+        self._readings: tuple[DepthSource, DepthSource] | None = None  # `PipelineConfig.masked`, once known
 
     def describe(self) -> dict:
         """Provenance: the resolved settings and the weight files used."""
@@ -229,9 +249,53 @@ class BronchOptPipeline:
 
     @torch.no_grad()
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
+        readings = self._masked_readings()
+        if readings and frame.rgb is not None and detect_fov_mask(frame.rgb) is not None:
+            return self._consensus(frame, case, T_init, camera, *readings)
+        return self._register(frame, case, T_init, camera, self.depth)
+
+    def _masked_readings(self) -> tuple[DepthSource, DepthSource] | tuple[()]:
+        """The two depth readings of a masked frame under `PipelineConfig.masked="consensus"`: the
+        router routing masked frames too, and its primary on the frame with the surround filled; ()
+        when the consensus does not apply (another setting, the oracle, or an estimator that is not a
+        router keeping masked frames)."""
+        if self._readings is None:
+            from bronchopt.models.depth_net import DepthRouter, SurroundFilled
+
+            cfg, readings = self.config, ()
+            if cfg.masked == "consensus" and cfg.depth == "estimate":
+                est = self.depth.estimator()
+                if isinstance(est, DepthRouter) and est.keep_masked:
+                    routed = DepthRouter(est.primary, est.secondary, est.max_distance, keep_masked=False)
+                    readings = (DepthSource("estimate", routed), DepthSource("estimate", SurroundFilled(est.primary)))
+            self._readings = readings
+        return self._readings
+
+    def _consensus(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera, first: DepthSource,
+                   second: DepthSource) -> RegistrationResult:
+        """`PipelineConfig.masked="consensus"` on a masked frame: the first reading's pose where the
+        second reading's registration moved too and ended within the consensus bounds of it, else `T_init`."""
+        a = self._register(frame, case, T_init, camera, first)
+        T_init = np.array(T_init, dtype=np.float64)
+        if np.array_equal(a.pose, T_init):
+            return a
+        b = self._register(frame, case, T_init, camera, second)
+        timings = {k: a.timings.get(k, 0.0) + b.timings.get(k, 0.0) for k in {**a.timings, **b.timings}}
+        Ta, Tb = torch.from_numpy(a.pose)[None], torch.from_numpy(b.pose)[None]
+        agree = (not np.array_equal(b.pose, T_init)
+                 and float(translation_distance(Ta, Tb)[0]) <= self.config.consensus_mm
+                 and float(rotation_angle(Ta, Tb)[0]) <= self.config.consensus_rad)
+        if agree:
+            return replace(a, timings=timings)
+        return RegistrationResult(pose=T_init.copy(), trajectory=np.concatenate([a.trajectory, T_init[None]]),
+                                  timings=timings, confidence=0.0)
+
+    def _register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera,
+                  depth: DepthSource) -> RegistrationResult:
+        """The nested loop (the module docstring) with `depth` as the frame's evidence."""
         cfg = self.config
         parts, setup_s = self.parts_for(case)
-        setup_s += parts.calibrate_gate(case, self.depth, camera)
+        setup_s += parts.calibrate_gate(case, depth, camera)
         timer = Timer(setup_s=setup_s)
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
@@ -243,7 +307,7 @@ class BronchOptPipeline:
             what does not depend on the networks; on a second thread when `overlap`, else first."""
             with torch.no_grad():  # grad mode is per thread
                 t0 = time.perf_counter()
-                ev = parts.verifier.evidence(self.depth(frame, camera), T_init, frame)
+                ev = parts.verifier.evidence(depth(frame, camera), T_init, frame)
                 t1 = time.perf_counter()
                 hyp = parts.starts(ev, camera) if cfg.refine and parts.verifier.has_evidence(ev) else None
                 return ev, hyp, {"depth_s": t1 - t0, "hypotheses_s": time.perf_counter() - t1}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -295,3 +296,42 @@ def test_bronchopts_estimator_routes_from_the_shipped_network_to_the_many_looks_
     d = router(torch.rand(2, 3, 64, 64))
     assert d.shape == (2, 64, 64) and (d > 0).all() and torch.isfinite(d).all()
     assert load_looks_router(tta=1).primary.elements == (0,)
+
+
+def test_a_surround_filled_reading_sees_no_black_outside_the_field_of_view():
+    """`SurroundFilled` (session 22): a masked frame is read after its black surround takes the colour
+    of the nearest pixel inside (`images.fill_outside`); a frame without a mask is read as it is."""
+    from bronchopt.images import detect_fov_mask, fill_outside, fov_disc, rgb_to_tensor
+    from bronchopt.models.depth_net import SurroundFilled
+
+    torch.manual_seed(2)
+    primary = DepthNetEstimator(DepthNet(SMALL).eval(), tta=4)
+    frames = (torch.rand(2, 32, 32, 3) * 200 + 40).to(torch.uint8).numpy()
+    inside = fov_disc(32, 32, 15.5, 15.5, 14.0)
+    frames[1][~inside] = 0
+    rgb = torch.stack([rgb_to_tensor(f) for f in frames])
+    detected = detect_fov_mask(frames[1])  # the disc, less its one-pixel edge
+    assert detected is not None and not (detected & ~inside).any()
+    filled = fill_outside(frames[1], detected)
+    assert (filled[detected] == frames[1][detected]).all() and filled[~inside].min() >= 40  # no black left
+    est = SurroundFilled(primary)
+    d = est(rgb)
+    assert torch.equal(d[0], primary(rgb[:1])[0])
+    assert torch.allclose(d[1], primary(rgb_to_tensor(filled)[None])[0], atol=1e-6)
+    assert not torch.allclose(d[1], primary(rgb[1:])[0], atol=1e-3)  # the surround changed the reading
+    assert est.tta == 4
+
+
+def test_fill_outside_copies_the_nearest_inside_pixel():
+    from bronchopt.images import fill_outside
+
+    rgb = np.zeros((3, 4, 3), np.uint8)
+    rgb[1, 1] = (10, 20, 30)
+    rgb[1, 2] = (200, 100, 50)
+    inside = np.zeros((3, 4), bool)
+    inside[1, 1:3] = True
+    out = fill_outside(rgb, inside)
+    assert out[:, 0].tolist() == [[10, 20, 30]] * 3 and out[:, 3].tolist() == [[200, 100, 50]] * 3
+    assert np.array_equal(fill_outside(rgb, np.zeros((3, 4), bool)), rgb)  # nothing inside: unchanged
+    with pytest.raises(ValueError):
+        fill_outside(rgb, np.ones((2, 2), bool))

@@ -310,3 +310,107 @@ def test_only_the_pipeline_reads_depth_with_the_router():
     assert d.shape == (40, 40) and bool((d > 0).all())
     with pytest.raises(ValueError):
         DepthSource("estimate", packaged="other")
+
+
+def _consensus_pipeline(monkeypatch, ends, **config):
+    """A pipeline with random networks and a router keeping masked frames, whose `_register` returns
+    `ends[reading]` (a pose) for each depth reading: "shipped" (its own), "routed" (the router with
+    masked frames routed too), "filled" (the primary on the filled frame). Returns (pipeline, calls)."""
+    from bronchopt.models.depth_net import DepthNet, DepthNetConfig, DepthNetEstimator, DepthRouter, SurroundFilled
+    from bronchopt.register.base import RegistrationResult
+
+    small = DepthNetConfig(size=32, channels=(4, 8, 8), head_channels=4)
+    torch.manual_seed(0)
+    router = DepthRouter(DepthNetEstimator(DepthNet(small).eval()), DepthNetEstimator(DepthNet(small).eval()), 0.02,
+                         keep_masked=True)
+    enc, head = _random("poseopt")
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(**config), estimator=router)
+    calls = []
+
+    def fake(frame, case, T_init, camera, depth):
+        est = depth.estimator()
+        name = ("shipped" if est is router else "filled" if isinstance(est, SurroundFilled)
+                else "routed" if isinstance(est, DepthRouter) and not est.keep_masked else "?")
+        calls.append(name)
+        pose = ends[name]
+        return RegistrationResult(pose=pose.copy(), trajectory=np.stack([T_init, pose]), timings={"refine_s": 1.0},
+                                  confidence=0.9, score=0.001)
+
+    monkeypatch.setattr(pipe, "_register", fake)
+    return pipe, calls
+
+
+def _shifted(mm=0.0, rad=0.0):
+    T = np.eye(4)
+    T[:3, 3] = (mm, 0.0, 0.0)
+    c, s = np.cos(rad), np.sin(rad)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    return T
+
+
+def test_a_masked_frame_keeps_a_pose_only_where_two_depth_readings_agree_on_it(monkeypatch):
+    """`PipelineConfig.masked="consensus"` (session 22): a frame with a scope's black surround is
+    registered with the router's many-looks reading and with the shipped network's reading of the
+    filled frame; the first pose stands only where both moved and ended within 1.5 mm and 0.1 rad."""
+    from bronchopt.images import fov_disc
+
+    T0 = np.eye(4)
+    plain = (np.random.default_rng(0).random((32, 32, 3)) * 200 + 40).astype(np.uint8)
+    masked = plain.copy()
+    masked[~fov_disc(32, 32, 15.5, 15.5, 14.0)] = 0
+    cam = DEFAULT_CAMERA.resized(32, 32)
+    case = SimpleNamespace(root="c")
+
+    def run(rgb, **ends):
+        pipe, calls = _consensus_pipeline(monkeypatch, {"shipped": _shifted(9.0), **ends})
+        return pipe.register(Frame(case="c", frame_id=0, rgb=rgb), case, T0, cam), calls
+
+    a = _shifted(3.0, 0.2)
+    # a frame without a mask: the shipped reading, once
+    r, calls = run(plain, routed=a, filled=a)
+    assert calls == ["shipped"] and np.allclose(r.pose, _shifted(9.0))
+    # both moved and agree: the many-looks reading's pose, with both registrations' time
+    r, calls = run(masked, routed=a, filled=_shifted(3.0 + 1.4, 0.2 + 0.09))
+    assert calls == ["routed", "filled"] and np.array_equal(r.pose, a)
+    assert r.timings["refine_s"] == 2.0 and r.confidence == 0.9
+    # they part in translation, or in rotation: T_init, confidence 0, the trajectory ends there
+    for other in (_shifted(3.0 + 1.6, 0.2), _shifted(3.0, 0.2 + 0.11)):
+        r, calls = run(masked, routed=a, filled=other)
+        assert calls == ["routed", "filled"] and np.array_equal(r.pose, T0)
+        assert r.confidence == 0.0 and np.array_equal(r.trajectory[-1], T0)
+        check_result(r, "bronchopt")
+    # the second reading keeps T_init: T_init
+    r, _ = run(masked, routed=a, filled=T0)
+    assert np.array_equal(r.pose, T0)
+    # the first keeps T_init: T_init, and the second is not run
+    r, calls = run(masked, routed=T0, filled=a)
+    assert calls == ["routed"] and np.array_equal(r.pose, T0)
+    # `keep`: the shipped reading, as before session 22
+    pipe, calls = _consensus_pipeline(monkeypatch, {"shipped": _shifted(9.0)}, masked="keep")
+    pipe.register(Frame(case="c", frame_id=0, rgb=masked), case, T0, cam)
+    assert calls == ["shipped"]
+    with pytest.raises(ValueError):
+        PipelineConfig(consensus_mm=-1.0)
+    with pytest.raises(ValueError):
+        PipelineConfig(masked="other")
+
+
+def test_the_consensus_needs_a_router_that_keeps_masked_frames():
+    """Only `bronchopt`'s kind of estimator has two readings of a masked frame: another estimator, the
+    oracle and the paper's loop keep their one reading; the readings share the router's networks."""
+    from bronchopt.models.depth_net import DepthNet, DepthNetConfig, DepthNetEstimator, DepthRouter, SurroundFilled
+
+    small = DepthNetConfig(size=32, channels=(4, 8, 8), head_channels=4)
+    primary, secondary = DepthNetEstimator(DepthNet(small).eval()), DepthNetEstimator(DepthNet(small).eval())
+    enc, head = _random("poseopt")
+    readings = BronchOptPipeline(enc, head, 32, PipelineConfig(),
+                                 estimator=DepthRouter(primary, secondary, 0.02, keep_masked=True))._masked_readings()
+    routed, filled = (r.estimator() for r in readings)
+    assert isinstance(routed, DepthRouter) and not routed.keep_masked and routed.max_distance == 0.02
+    assert routed.primary is primary and routed.secondary is secondary
+    assert isinstance(filled, SurroundFilled) and filled.primary is primary
+    for est, cfg in ((primary, PipelineConfig()), (DepthRouter(primary, secondary, 0.02), PipelineConfig()),
+                     (DepthRouter(primary, secondary, 0.02, keep_masked=True), PipelineConfig(depth="oracle")),
+                     (DepthRouter(primary, secondary, 0.02, keep_masked=True), PipelineConfig(masked="keep"))):
+        assert BronchOptPipeline(enc, head, 32, cfg, estimator=est)._masked_readings() == ()
+    assert PipelineConfig.paper().masked == "keep" and PipelineConfig().masked == "consensus"
