@@ -22,7 +22,10 @@ one-pass probe of a second network reads the frame differently (`log_depth_dista
 shipped network, and the many-looks network (`LOOKS_CHECKPOINT`) where the two part on a frame without
 a field-of-view mask; every other method keeps `load_depth_estimator()`. Routing masked frames too
 halved the randomised-look error but made more pairs worse than the tracked pose, on masked frames
-only (BENCHMARKS.md "Session 20", "Session 21").
+only (BENCHMARKS.md "Session 20", "Session 21"). Since session 22 `bronchopt` reads a masked frame
+twice, with the many-looks network and with the shipped network on the frame with its black surround
+filled (`SurroundFilled`), and keeps a pose only where the two registrations agree
+(`register.pipeline.PipelineConfig.masked`).
 Each network works at `DepthNetConfig.size` (128 x 128): a frame of another size is resized in
 (bilinear, antialiased; a non-square frame is stretched) and the log-depth resized back. The network
 predicts log-depth up to a shift; the estimator removes each image's mean log-depth and returns `exp`,
@@ -375,7 +378,8 @@ class DepthRouter(_ReadsWithPrimary):
             finds) keeps the primary's estimate whatever the distance. The secondary reads such frames
             far better, but no evidence gate found on phantoms tells its good poses there from its bad
             ones, while the primary's poor estimate there makes the shipped gate keep `T_init`
-            (BENCHMARKS.md "Session 21").
+            (BENCHMARKS.md "Session 21"). `bronchopt` registers such frames with both readings instead
+            (`register.pipeline.PipelineConfig.masked`, session 22).
     """
 
     def __init__(self, primary: DepthNetEstimator, secondary: DepthNetEstimator, max_distance: float,

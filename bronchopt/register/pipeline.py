@@ -15,6 +15,9 @@ a closed loop, and the ablations of the paper's Table 3.
     T = verifier.decide([T_init, T])                 the evidence gates judge the final pose
     every intermediate pose goes into the trajectory
 
+A frame with a scope's field-of-view mask runs the loop twice, on two depth readings, and keeps the
+first's pose only where the two agree (`PipelineConfig.masked`, since session 22).
+
 So the loop cannot walk away: the current pose is itself a candidate, and each round's result replaces
 it only if it scores lower (`register/verify.py`), whatever the head or the refiner proposes.
 
