@@ -298,7 +298,7 @@ class BronchOptPipeline:
         """The nested loop (the module docstring) with `depth` as the frame's evidence."""
         cfg = self.config
         parts, setup_s = self.parts_for(case)
-        setup_s += parts.calibrate_gate(case, depth, camera)
+        setup_s += parts.calibrate_gate(case, self.depth, camera)  # the case's gate: the method's own depth
         timer = Timer(setup_s=setup_s)
         T_init = np.array(T_init, dtype=np.float64)
         cam = camera.resized(self.size, self.size)
