@@ -414,3 +414,39 @@ def test_the_consensus_needs_a_router_that_keeps_masked_frames():
                      (DepthRouter(primary, secondary, 0.02, keep_masked=True), PipelineConfig(masked="keep"))):
         assert BronchOptPipeline(enc, head, 32, cfg, estimator=est)._masked_readings() == ()
     assert PipelineConfig.paper().masked == "keep" and PipelineConfig().masked == "consensus"
+
+
+def test_a_masked_frame_runs_both_registrations_end_to_end_and_the_case_gate_reads_the_methods_depth(bench,
+                                                                                                    monkeypatch):
+    """The consensus with real (random) networks on a phantom frame given a scope's black surround:
+    both readings register, the result is a valid answer, and the case's gate is calibrated with the
+    method's own depth source whichever reading registers."""
+    from bronchopt.images import fov_disc
+    from bronchopt.models.depth_net import DepthNet, DepthNetConfig, DepthNetEstimator, DepthRouter
+    from bronchopt.register.diffrend import CaseParts
+
+    small = DepthNetConfig(size=32, channels=(4, 8, 8), head_channels=4)
+    torch.manual_seed(3)
+    router = DepthRouter(DepthNetEstimator(DepthNet(small).eval()), DepthNetEstimator(DepthNet(small).eval()), 0.0,
+                         keep_masked=True)
+    enc, head = _random("poseopt")
+    no_gate = VerifierConfig(max_score=float("inf"))  # random networks fit nothing: let the first reading move
+    pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(refiner=FAST_REFINER, polish=None, verifier=no_gate),
+                             estimator=router)
+    seen = []
+    real = CaseParts.calibrate_gate
+    monkeypatch.setattr(CaseParts, "calibrate_gate", lambda self, case, depth, camera: seen.append(depth) or
+                        real(self, case, depth, camera))
+    readings = []
+    real_register = pipe._register
+    monkeypatch.setattr(pipe, "_register", lambda *a: readings.append(a[-1]) or real_register(*a))
+    frame, case, pair = next(_frames(bench))
+    rgb = frame.rgb.copy()
+    h, w = rgb.shape[:2]
+    rgb[~fov_disc(h, w, (w - 1) / 2, (h - 1) / 2, 0.4 * min(h, w))] = 0
+    res = check_result(pipe.register(Frame(frame.case, frame.frame_id, rgb), case.anatomy(), pair.T_init,
+                                     case.camera), "bronchopt")
+    assert readings == list(pipe._masked_readings())  # the many-looks reading, then the filled frame's
+    assert len(seen) == 2 and all(d is pipe.depth for d in seen)
+    np.testing.assert_allclose(res.trajectory[0], pair.T_init, atol=1e-12)
+    assert not np.array_equal(res.pose, pair.T_init) or res.confidence == 0.0  # kept T_init: they parted
