@@ -17,7 +17,8 @@ instead, `PATH:TAU`, a `DepthRouter` from the shipped network (four turns) to th
 where a one-pass probe of PATH lies more than SI TAU from the shipped estimate (session 20), with
 `BRONCHOPT_DEPTH_ROUTER_KEEP_MASKED=1` keeping the shipped estimate on frames with a field-of-view mask
 (session 21; since session 22 `bronchopt` then registers such frames twice, `PipelineConfig.masked`:
-`BRONCHOPT_PIPELINE='{"masked": "keep"}'` is session 21's route2m); `BRONCHOPT_FOV`: the verifier's `fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
+`BRONCHOPT_PIPELINE='{"masked": "keep"}'` is session 21's route2m); `BRONCHOPT_FOV`: the verifier's
+`fov` (`off` / `detect`); `BRONCHOPT_MAX_SCORE`: the
 verifier's `max_score` (default: `VerifierConfig`'s; `inf`: off); `BRONCHOPT_RELATIVE_GATE`: its
 `relative_gate`; `BRONCHOPT_CASE_GATE`: its `case_gate` (`none`: off); `BRONCHOPT_VERIFIER`: JSON
 `VerifierConfig` fields (after the others), e.g. `{"shading": 0.3}`; `BRONCHOPT_WEIGHTS_DIR`: a folder holding the

@@ -472,8 +472,8 @@ def load_looks_router(tta: int | None = None) -> DepthRouter:
     (None: `DEFAULT_TTA`), keeping the shipped network on frames with a field-of-view mask
     (`keep_masked`). On the training look it is the shipped network on 99 % of frames; on another
     look without a mask it reads the frame with the network that saw many (BENCHMARKS.md "Session 21")."""
-    return DepthRouter(load_depth_estimator(None, tta), load_depth_estimator(LOOKS_CHECKPOINT, tta), LOOKS_ROUTE_DISTANCE,
-                       keep_masked=True)
+    return DepthRouter(load_depth_estimator(None, tta), load_depth_estimator(LOOKS_CHECKPOINT, tta),
+                       LOOKS_ROUTE_DISTANCE, keep_masked=True)
 
 
 def _check_rgb(rgb: torch.Tensor) -> None:
