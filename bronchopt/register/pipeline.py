@@ -171,6 +171,11 @@ class PipelineConfig:
             (BENCHMARKS.md "Session 22"). Other estimators, and the paper's loop, keep.
         consensus_mm, consensus_rad: how far apart (mm, rad) the two registrations of `consensus` may
             end (chosen on used phantom sets, session 22).
+        consensus_fov: where the second registration of `consensus` (the filled frame's) scores its
+            depth: `detect`, inside the detected field of view only (`VerifierConfig.fov`'s `detect`, for
+            that registration alone), as the filled surround is no reading of the airway; `off`, every
+            pixel (session 22). A frame's own `fov_mask` is used by both registrations either way.
+            `detect` since session 23 (BENCHMARKS.md "Session 23").
     """
 
     rounds: int = 1
@@ -188,6 +193,7 @@ class PipelineConfig:
     masked: Literal["keep", "consensus"] = "consensus"
     consensus_mm: float = 1.5
     consensus_rad: float = 0.1
+    consensus_fov: Literal["off", "detect"] = "detect"
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -253,8 +259,9 @@ class BronchOptPipeline:
     @torch.no_grad()
     def register(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera) -> RegistrationResult:
         readings = self._masked_readings()
-        if readings and frame.rgb is not None and detect_fov_mask(frame.rgb) is not None:
-            return self._consensus(frame, case, T_init, camera, *readings)
+        mask = detect_fov_mask(frame.rgb) if readings and frame.rgb is not None else None
+        if mask is not None:
+            return self._consensus(frame, case, T_init, camera, *readings, mask=mask)
         return self._register(frame, case, T_init, camera, self.depth)
 
     def _masked_readings(self) -> tuple[DepthSource, DepthSource] | tuple[()]:
@@ -275,14 +282,18 @@ class BronchOptPipeline:
         return self._readings
 
     def _consensus(self, frame: Frame, case: Case, T_init: np.ndarray, camera: Camera, first: DepthSource,
-                   second: DepthSource) -> RegistrationResult:
-        """`PipelineConfig.masked="consensus"` on a masked frame: the first reading's pose where the
-        second reading's registration moved too and ended within the consensus bounds of it, else `T_init`."""
+                   second: DepthSource, mask: np.ndarray) -> RegistrationResult:
+        """`PipelineConfig.masked="consensus"` on a frame with the field of view `mask (H, W)` (bool,
+        True inside, `images.detect_fov_mask`): the first reading's pose where the second reading's
+        registration (inside `mask` only with `consensus_fov="detect"`) moved too and ended within the
+        consensus bounds of it, else `T_init`."""
         a = self._register(frame, case, T_init, camera, first)
         T_init = np.array(T_init, dtype=np.float64)
         if np.array_equal(a.pose, T_init):
             return a
-        b = self._register(frame, case, T_init, camera, second)
+        inside = frame if self.config.consensus_fov == "off" or frame.fov_mask is not None \
+            else replace(frame, fov_mask=mask)
+        b = self._register(inside, case, T_init, camera, second)
         timings = {k: a.timings.get(k, 0.0) + b.timings.get(k, 0.0) for k in {**a.timings, **b.timings}}
         Ta, Tb = torch.from_numpy(a.pose)[None], torch.from_numpy(b.pose)[None]
         agree = (not np.array_equal(b.pose, T_init)

@@ -315,7 +315,8 @@ def test_only_the_pipeline_reads_depth_with_the_router():
 def _consensus_pipeline(monkeypatch, ends, **config):
     """A pipeline with random networks and a router keeping masked frames, whose `_register` returns
     `ends[reading]` (a pose) for each depth reading: "shipped" (its own), "routed" (the router with
-    masked frames routed too), "filled" (the primary on the filled frame). Returns (pipeline, calls)."""
+    masked frames routed too), "filled" (the primary on the filled frame). Returns (pipeline, calls);
+    `calls.masks` holds the `fov_mask` of the frame each call got."""
     from bronchopt.models.depth_net import DepthNet, DepthNetConfig, DepthNetEstimator, DepthRouter, SurroundFilled
     from bronchopt.register.base import RegistrationResult
 
@@ -325,19 +326,28 @@ def _consensus_pipeline(monkeypatch, ends, **config):
                          keep_masked=True)
     enc, head = _random("poseopt")
     pipe = BronchOptPipeline(enc, head, 32, PipelineConfig(**config), estimator=router)
-    calls = []
+    calls = _Calls()
 
     def fake(frame, case, T_init, camera, depth):
         est = depth.estimator()
         name = ("shipped" if est is router else "filled" if isinstance(est, SurroundFilled)
                 else "routed" if isinstance(est, DepthRouter) and not est.keep_masked else "?")
         calls.append(name)
+        calls.masks.append(frame.fov_mask)
         pose = ends[name]
         return RegistrationResult(pose=pose.copy(), trajectory=np.stack([T_init, pose]), timings={"refine_s": 1.0},
                                   confidence=0.9, score=0.001)
 
     monkeypatch.setattr(pipe, "_register", fake)
     return pipe, calls
+
+
+class _Calls(list):
+    """The readings `_consensus_pipeline`'s registrations were called with, in order, and their frames' masks."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.masks = []
 
 
 def _shifted(mm=0.0, rad=0.0):
@@ -393,6 +403,35 @@ def test_a_masked_frame_keeps_a_pose_only_where_two_depth_readings_agree_on_it(m
         PipelineConfig(consensus_mm=-1.0)
     with pytest.raises(ValueError):
         PipelineConfig(masked="other")
+
+
+def test_the_filled_frames_registration_scores_inside_the_detected_field_of_view(monkeypatch):
+    """`PipelineConfig.consensus_fov` (session 23): with `detect` (the default) the second registration
+    of a masked frame gets the frame with the detected field of view as its `fov_mask`, the first the
+    frame as it came; with `off` both get it as it came; a frame's own mask is never replaced."""
+    from bronchopt.images import detect_fov_mask, fov_disc
+
+    T0, cam, case = np.eye(4), DEFAULT_CAMERA.resized(32, 32), SimpleNamespace(root="c")
+    rgb = (np.random.default_rng(1).random((32, 32, 3)) * 200 + 40).astype(np.uint8)
+    rgb[~fov_disc(32, 32, 15.5, 15.5, 13.0)] = 0
+    detected = detect_fov_mask(rgb)
+    assert detected is not None and not detected.all()
+    a = _shifted(3.0, 0.2)
+    assert PipelineConfig().consensus_fov == "detect"
+    pipe, calls = _consensus_pipeline(monkeypatch, {"shipped": _shifted(9.0), "routed": a, "filled": a})
+    r = pipe.register(Frame(case="c", frame_id=0, rgb=rgb), case, T0, cam)
+    assert calls == ["routed", "filled"] and np.array_equal(r.pose, a)
+    assert calls.masks[0] is None and np.array_equal(calls.masks[1], detected)
+    pipe, calls = _consensus_pipeline(monkeypatch, {"shipped": _shifted(9.0), "routed": a, "filled": a},
+                                      consensus_fov="off")
+    pipe.register(Frame(case="c", frame_id=0, rgb=rgb), case, T0, cam)
+    assert calls == ["routed", "filled"] and calls.masks == [None, None]
+    own = fov_disc(32, 32, 15.5, 15.5, 10.0)
+    pipe, calls = _consensus_pipeline(monkeypatch, {"shipped": _shifted(9.0), "routed": a, "filled": a})
+    pipe.register(Frame(case="c", frame_id=0, rgb=rgb, fov_mask=own), case, T0, cam)
+    assert all(m is own for m in calls.masks) and len(calls.masks) == 2
+    with pytest.raises(ValueError):
+        PipelineConfig(consensus_fov="inside")
 
 
 def test_the_consensus_needs_a_router_that_keeps_masked_frames():
