@@ -62,25 +62,34 @@ def level_table(pairs_csv: Path) -> dict[str, tuple[int, float, float, float]]:
     return out
 
 
-def depth_scores(root: Path) -> dict[str, tuple[float, float]]:
-    """Per level and "all": (mean SI, mean DS) of the shipped depth network over every benchmark frame."""
+def depth_scores(root: Path) -> tuple[dict[str, tuple[float, float]], dict[str, float] | None]:
+    """Per level and "all": (mean SI, mean DS) of the shipped depth network over every benchmark frame,
+    and the mean SI inside each frame's field of view (`images.detect_fov_mask`; the whole frame where it
+    finds none), or None when no frame of the look has a mask. Outside the mask the frame is black: no
+    network reads depth there, and the whole-frame SI counts those pixels too."""
+    from bronchopt.images import detect_fov_mask
     from bronchopt.models.depth_net import load_depth_estimator
 
     est = load_depth_estimator()
     ds = load_dataset(root)
-    rows = []
+    rows, masked = [], False
     with torch.no_grad():
         for pair in ds.pairs():
             case = ds.cases[pair.case]
             d_g = case.depth(pair.frame_id)
-            d_p = est(rgb_to_tensor(case.image(pair.frame_id))[None])[0].numpy()
-            rows.append((pair.level, scale_invariant_log(d_p, d_g), depth_similarity(d_p, d_g)))
-    out = {}
+            rgb = case.image(pair.frame_id)
+            d_p = est(rgb_to_tensor(rgb)[None])[0].numpy()
+            fov = detect_fov_mask(rgb)
+            masked |= fov is not None
+            rows.append((pair.level, scale_invariant_log(d_p, d_g), depth_similarity(d_p, d_g),
+                         scale_invariant_log(d_p, d_g, fov)))
+    out, inside = {}, {}
     for level in (*LEVELS, "all"):
         sel = [r for r in rows if level == "all" or r[0] == level]
         if sel:
             out[level] = (float(np.nanmean([r[1] for r in sel])), float(np.nanmean([r[2] for r in sel])))
-    return out
+            inside[level] = float(np.nanmean([r[3] for r in sel]))
+    return out, (inside if masked else None)
 
 
 def shader_costs(case_dir: Path, looks: list[str], frames: int = 30) -> dict[str, float]:
@@ -124,7 +133,7 @@ def main() -> None:
     from bronchopt.eval.harness import evaluate
 
     torch.set_num_threads(1)
-    tables, depth, took = {}, {}, {}
+    tables, depth, inside, took = {}, {}, {}, {}
     for look in args.looks:
         bench = args.work / f"bench_{look}"
         if not (bench / "dataset.json").is_file():
@@ -137,7 +146,7 @@ def main() -> None:
                 evaluate(bench, method, res, workers=args.workers, max_pairs=args.pairs, figures=0)
                 took[(look, method)] = time.perf_counter() - t0
             tables[(look, method)] = level_table(res / "pairs.csv")
-        depth[look] = depth_scores(bench)
+        depth[look], inside[look] = depth_scores(bench)
     costs = shader_costs(args.case, ["default", "randomized", *[lk for lk in args.looks if lk != "default"]])
 
     lines = machine_lines() + [
@@ -164,12 +173,21 @@ def main() -> None:
     for look in args.looks:
         lines.append(f"    {look:<12}" + "".join(f"{f'{depth[look][lv][0]:.4f} / {depth[look][lv][1]:.3f}':>18}"
                                                for lv in (*LEVELS, "all") if lv in depth[look]))
+    fov_looks = [look for look in args.looks if inside[look] is not None]
+    if fov_looks:
+        lines += ["", "(c') the same network, mean SI inside each frame's detected field of view "
+                  "(images.detect_fov_mask), on the looks with one"]
+        lines.append(f"    {'look':<12}" + "".join(f"{lv:>18}" for lv in (*LEVELS, "all")))
+        for look in fov_looks:
+            lines.append(f"    {look:<12}" + "".join(f"{inside[look][lv]:>18.4f}" for lv in (*LEVELS, "all")
+                                                   if lv in inside[look]))
     if took:
         lines += ["", "evaluation wall time this run: " + ", ".join(f"{lk}/{m} {s / 60:.1f} min"
                                                                   for (lk, m), s in took.items())]
     write_results("\n".join(lines) + "\n", args.out)
     (args.out.with_suffix(".json")).write_text(json.dumps(
-        {"registration": {f"{lk}/{m}": t for (lk, m), t in tables.items()}, "depth": depth, "shader_ms": costs},
+        {"registration": {f"{lk}/{m}": t for (lk, m), t in tables.items()}, "depth": depth,
+         "depth_si_inside_fov": {lk: v for lk, v in inside.items() if v is not None}, "shader_ms": costs},
         indent=1))
 
 
