@@ -16,7 +16,8 @@ a closed loop, and the ablations of the paper's Table 3.
     every intermediate pose goes into the trajectory
 
 A frame with a scope's field-of-view mask runs the loop twice, on two depth readings, and keeps the
-first's pose only where the two agree (`PipelineConfig.masked`, since session 22).
+first's pose only where the two agree (`PipelineConfig.masked`, since session 22); the second scores
+inside the detected field of view only (`PipelineConfig.consensus_fov`, since session 23).
 
 So the loop cannot walk away: the current pose is itself a candidate, and each round's result replaces
 it only if it scores lower (`register/verify.py`), whatever the head or the refiner proposes.
