@@ -171,8 +171,13 @@ def _init_worker(config: DatasetConfig, case_idx: int, case_dir: Path, out_dir: 
     _STATE = _WorkerState.load(config, case_idx, case_dir, out_dir)
 
 
+def _record_dir(out_dir: Path) -> Path:
+    """The folder of a case's frame records during a run: `<out>/.partial/<case>/`, beside the case's `out_dir`."""
+    return out_dir.parent / PARTIAL / out_dir.name
+
+
 def _record_path(out_dir: Path, frame_id: int) -> Path:
-    return out_dir.parent / PARTIAL / out_dir.name / f"{frame_name(frame_id)}.json"
+    return _record_dir(out_dir) / f"{frame_name(frame_id)}.json"
 
 
 def _frame_files(out_dir: Path, frame_id: int, mode: str) -> list[Path]:
@@ -379,8 +384,10 @@ def _run_tasks(tasks: list[_Task], job: _CaseJob, config: DatasetConfig, workers
                 bar.update(1)
     except BaseException:
         # The pool's workers are killed where they stand (and joined) on the way out, so one may leave
-        # the temporary file it was writing; none of them can write once the pool is gone.
-        _remove_temporaries(job.out)
+        # the temporary file it was writing, a frame's files or its record; none of them can write once
+        # the pool is gone.
+        for folder in (job.out, _record_dir(job.out)):
+            _remove_temporaries(folder)
         raise
     return out
 

@@ -166,3 +166,32 @@ def test_cli_functions(phantom_case, tmp_path, capsys):
     args = parser.parse_args(["make-dataset", str(phantom_case), "--out", str(tmp_path / "cli2"), "--size", "4", "4"])
     with pytest.raises(InputError, match="at least 8"):
         args.func(args)
+
+
+def test_a_run_stopped_in_its_pool_removes_the_temporary_files_of_frames_and_records(tmp_path, monkeypatch):
+    """A worker killed mid-write leaves `.<name>.<random>.tmp<suffix>` beside a frame's files (the case's
+    folder) or beside its record (`.partial/<case>/`); when the pool stops the run, both are removed and
+    finished files are kept. (The slow signal test saw a record's left behind once.)"""
+    import contextlib
+
+    from bronchopt.dataset import writer
+
+    job = writer._CaseJob(index=0, name="ph3", src=tmp_path / "src", out=tmp_path / "d" / "ph3")
+    records = writer._record_dir(job.out)
+    assert records == tmp_path / "d" / ".partial" / "ph3"
+    left = [job.out / "images" / ".000008.x1.tmp.png", records / ".000008.h8c3og5_.tmp.json"]
+    kept = [job.out / "images" / "000007.png", records / "000007.json"]
+
+    @contextlib.contextmanager
+    def killed_pool(*args, **kwargs):  # the workers wrote, then the run was stopped
+        for p in left + kept:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(b"x")
+        raise KeyboardInterrupt
+        yield
+
+    monkeypatch.setattr(writer, "quiet_pool", killed_pool)
+    tasks = [object(), object()]
+    with pytest.raises(KeyboardInterrupt):
+        writer._run_tasks(tasks, job, None, 2, bar=None)
+    assert not any(p.exists() for p in left) and all(p.is_file() for p in kept)
